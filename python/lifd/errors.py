@@ -1,0 +1,62 @@
+"""The one exception hierarchy of lifd.
+
+Every error lifd raises on purpose is a :class:`LifdError`. Errors about bad arguments also
+derive from the built-in :class:`ValueError` or :class:`TypeError`, so code written against the
+standard exceptions keeps working. The native core (``lifd._core``) raises these same classes.
+
+::
+
+    LifdError
+    ├── InvalidInputError (ValueError)      a value is wrong
+    │   ├── ShapeError                      wrong rank, mismatched or empty dimensions
+    │   ├── NonFiniteError                  NaN or inf where a finite number is needed
+    │   ├── ZeroNormError                   a token with zero norm (cosine undefined)
+    │   └── ConfigError                     an unknown, mistyped or out-of-range config field
+    ├── InvalidDtypeError (TypeError)       an array of the wrong dtype
+    └── InfeasibleAssignmentError (ValueError)  no finite-cost assignment exists
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "ConfigError",
+    "InfeasibleAssignmentError",
+    "InvalidDtypeError",
+    "InvalidInputError",
+    "LifdError",
+    "NonFiniteError",
+    "ShapeError",
+    "ZeroNormError",
+]
+
+
+class LifdError(Exception):
+    """Base class of every error lifd raises on purpose."""
+
+
+class InvalidInputError(LifdError, ValueError):
+    """An argument has a wrong value."""
+
+
+class ShapeError(InvalidInputError):
+    """An array has the wrong rank, mismatched dimensions or an empty axis."""
+
+
+class NonFiniteError(InvalidInputError):
+    """An array holds NaN or inf where only finite numbers make sense."""
+
+
+class ZeroNormError(InvalidInputError):
+    """A token has zero Euclidean norm, so its cosine similarity is undefined."""
+
+
+class ConfigError(InvalidInputError):
+    """A configuration is invalid: an unknown key, a wrong type or a value out of range."""
+
+
+class InvalidDtypeError(LifdError, TypeError):
+    """An array has a dtype the operation does not accept."""
+
+
+class InfeasibleAssignmentError(LifdError, ValueError):
+    """A cost matrix admits no assignment of finite total cost."""

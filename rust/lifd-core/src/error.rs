@@ -1,0 +1,43 @@
+//! The one error type of the core. Each variant is one way input can be wrong.
+
+/// A failure of a `lifd-core` function. The binding crate maps every variant to a Python
+/// exception under `lifd.errors.LifdError`.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Error {
+    /// An array has the wrong number of dimensions or a dimension that does not match.
+    #[error("{0}")]
+    Shape(String),
+    /// An array has no elements where at least one is needed.
+    #[error("{name} is empty (shape {shape:?}); at least one element is needed along every axis")]
+    Empty {
+        /// Which argument.
+        name: String,
+        /// Its shape.
+        shape: Vec<usize>,
+    },
+    /// A NaN or infinite value where only finite numbers make sense.
+    #[error("{name} holds a non-finite value (NaN or inf) at {location}")]
+    NonFinite {
+        /// Which argument.
+        name: String,
+        /// Where, e.g. `episode 0, step 3, token 5` or `row 2, column 7`.
+        location: String,
+    },
+    /// A token whose Euclidean norm is zero, so its cosine with anything is undefined.
+    #[error("{name} has a zero-norm token at {location}; cosine similarity is undefined for it")]
+    ZeroNorm {
+        /// Which argument.
+        name: String,
+        /// Where, e.g. `episode 0, step 3, token 5`.
+        location: String,
+    },
+    /// A scalar argument outside its valid range or a set of arguments that do not fit together.
+    #[error("{0}")]
+    InvalidArgument(String),
+    /// The cost matrix admits no assignment of finite total cost.
+    #[error("cost matrix is infeasible: no assignment avoids the +inf entries")]
+    Infeasible,
+}
+
+/// Result alias used throughout the core.
+pub type Result<T> = std::result::Result<T, Error>;
