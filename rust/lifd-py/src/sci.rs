@@ -1,7 +1,8 @@
 //! Bindings of `lifd_core::sci`: assignment, matched cosine, SCI and its summaries.
 
-use lifd_core::sci::cosine::{matched_cosine as core_matched_cosine, Float, MatchedCosine};
+use lifd_core::sci::cosine::{matched_cosine as core_matched_cosine, MatchedCosine};
 use lifd_core::sci::index::{self, MaskProtocol};
+use lifd_core::sci::kernels::Float;
 use lifd_core::sci::lsap::{linear_sum_assignment as core_lsap, Workspace};
 use ndarray::{ArrayViewD, Axis, Ix2, Ix4};
 use numpy::{
@@ -110,9 +111,9 @@ fn as_batch<'a, T>(v: ArrayViewD<'a, T>, name: &str) -> PyResult<ndarray::ArrayV
 ///         to it (-1 where M_gen < M_teacher leaves it unmatched).
 ///
 /// Returns:
-///     (c, permutation or None, shortcut_steps): c is float64 (H,) or (B, H); permutation is
-///     int64 (H, M_teacher) or (B, H, M_teacher); shortcut_steps counts the steps whose
-///     assignment was settled without running the solver (each row's best column distinct).
+///     (c, permutation or None, shortcut): c is float64 (H,) or (B, H); permutation is
+///     int64 (H, M_teacher) or (B, H, M_teacher); shortcut is bool (H,) or (B, H), true where
+///     the step's assignment was settled without the solver (each row's best column distinct).
 #[pyfunction]
 #[pyo3(signature = (generated, teacher, return_permutation = false))]
 fn matched_cosine<'py>(
@@ -162,21 +163,26 @@ fn matched_cosine<'py>(
             )));
         }
     };
-    let shortcut = out.shortcut_steps;
-    let c = if batched {
-        out.c.into_pyarray(py).into_any()
-    } else {
-        out.c
-            .index_axis_move(Axis(0), 0)
-            .into_pyarray(py)
-            .into_any()
-    };
+    // A (H, M, d) input gets its leading batch axis taken off again.
+    let c = unbatch(py, out.c, batched);
+    let shortcut = unbatch(py, out.shortcut, batched);
     let perm = match out.permutation {
-        Some(p) if batched => p.into_pyarray(py).into_any(),
-        Some(p) => p.index_axis_move(Axis(0), 0).into_pyarray(py).into_any(),
+        Some(p) => unbatch(py, p, batched),
         None => py.None().into_bound(py),
     };
-    PyTuple::new(py, [c, perm, shortcut.into_pyobject(py)?.into_any()])
+    PyTuple::new(py, [c, perm, shortcut])
+}
+
+fn unbatch<T: numpy::Element, D: ndarray::RemoveAxis>(
+    py: Python<'_>,
+    a: ndarray::Array<T, D>,
+    batched: bool,
+) -> Bound<'_, PyAny> {
+    if batched {
+        a.into_pyarray(py).into_any()
+    } else {
+        a.index_axis_move(Axis(0), 0).into_pyarray(py).into_any()
+    }
 }
 
 /// SCI = 1 - mean of c_t over the steps t >= warmup, of each episode.

@@ -1,8 +1,8 @@
 //! Per-step Hungarian-matched cosine between generated and teacher scene tokens.
 //!
 //! For each step the cosine matrix of the two token sets is one matrix product of the
-//! row-normalised tokens (a blocked GEMM from `ndarray`/`matrixmultiply`, in the input's own
-//! precision). When every row's best column is distinct that choice is already optimal (each
+//! row-normalised tokens (faer's GEMM, in the input's own precision), unless the cheaper
+//! certificate of [`super::prefix`] settles the step first. When every row's best column is distinct that choice is already optimal (each
 //! row attains its own maximum); otherwise the exact solver of [`super::lsap`] runs on it. The
 //! matched cosines are then recomputed from the raw tokens in `f64`, so `c_t` carries no more
 //! than the matching's rounding. Steps run in parallel on rayon's pool.
@@ -10,30 +10,13 @@
 //! Our reading where the paper is silent: with `M_gen != M_teacher` the smaller side is matched
 //! into the larger and `c_t` is the mean over the `min(M_gen, M_teacher)` matched pairs.
 
-use ndarray::linalg::general_mat_mul;
-use ndarray::{s, Array2, Array3, ArrayView2, ArrayView4, Axis, LinalgScalar};
+use ndarray::{s, Array2, Array3, ArrayView2, ArrayView4, Axis};
 use rayon::prelude::*;
 
+use super::kernels::{argmax, dot_f64, Float, UnitTokens};
 use super::lsap::{solve_row_major, Workspace};
+use super::prefix::PrefixBound;
 use crate::{Error, Result};
-
-/// The float types the SCI accepts: `f32` and `f64`.
-pub trait Float: LinalgScalar + Send + Sync + Into<f64> + PartialOrd {
-    /// Rounds an `f64` to this type.
-    fn from_f64(x: f64) -> Self;
-}
-
-impl Float for f32 {
-    fn from_f64(x: f64) -> Self {
-        x as f32
-    }
-}
-
-impl Float for f64 {
-    fn from_f64(x: f64) -> Self {
-        x
-    }
-}
 
 /// Matched cosines of a batch of episodes.
 #[derive(Debug, Clone, PartialEq)]
@@ -43,148 +26,82 @@ pub struct MatchedCosine {
     /// `(B, H, M_teacher)`: for each teacher token `m`, the generated token `Π_t(m)` matched to
     /// it, or `-1` where `M_gen < M_teacher` left it unmatched. Present when asked for.
     pub permutation: Option<Array3<i64>>,
-    /// How many steps were settled by the distinct-argmax shortcut (the rest ran the solver).
-    pub shortcut_steps: usize,
+    /// `(B, H)`: true where the distinct-argmax shortcut settled the step (false: the solver ran).
+    pub shortcut: Array2<bool>,
 }
 
 /// Per-thread buffers, so a step allocates nothing once the thread has seen one step.
 struct Scratch<T> {
-    rows: Array2<T>,
-    cols: Array2<T>,
+    rows: UnitTokens<T>,
+    cols: UnitTokens<T>,
+    energy: Vec<f64>,
     sim: Array2<T>,
     cost: Vec<f64>,
     best: Vec<usize>,
     taken: Vec<bool>,
     assignment: Vec<usize>,
-    rows_norm: Vec<f64>,
-    cols_norm: Vec<f64>,
     lsap: Workspace,
+    prefix: PrefixBound<T>,
 }
 
 impl<T: Float> Scratch<T> {
     fn new() -> Self {
         Self {
-            rows: Array2::zeros((0, 0)),
-            cols: Array2::zeros((0, 0)),
+            rows: UnitTokens::new(),
+            cols: UnitTokens::new(),
+            energy: Vec::new(),
             sim: Array2::zeros((0, 0)),
             cost: Vec::new(),
             best: Vec::new(),
             taken: Vec::new(),
             assignment: Vec::new(),
-            rows_norm: Vec::new(),
-            cols_norm: Vec::new(),
             lsap: Workspace::new(),
+            prefix: PrefixBound::new(),
         }
     }
-}
-
-/// Euclidean norm in `f64`, scaled so that large finite entries cannot overflow; `None` when an
-/// entry is NaN or infinite.
-fn norm<T: Float>(x: ndarray::ArrayView1<'_, T>) -> Option<f64> {
-    let mut peak = 0.0_f64;
-    for &e in x {
-        let e: f64 = e.into();
-        if !e.is_finite() {
-            return None;
-        }
-        peak = peak.max(e.abs());
-    }
-    if peak == 0.0 {
-        return Some(0.0);
-    }
-    let sum: f64 = x
-        .iter()
-        .map(|&e| {
-            let e = Into::<f64>::into(e) / peak;
-            e * e
-        })
-        .sum();
-    Some(peak * sum.sqrt())
-}
-
-/// Checks every token of one step, writes their norms into `norms` and the unit tokens into `out`.
-fn normalise<T: Float>(
-    tokens: ArrayView2<'_, T>,
-    name: &str,
-    episode: usize,
-    step: usize,
-    norms: &mut Vec<f64>,
-    out: &mut Array2<T>,
-) -> Result<()> {
-    let location = |m: usize| format!("episode {episode}, step {step}, token {m}");
-    if out.dim() != tokens.dim() {
-        *out = Array2::zeros(tokens.dim());
-    }
-    norms.clear();
-    for (m, (row, mut dst)) in tokens.outer_iter().zip(out.outer_iter_mut()).enumerate() {
-        let n = norm(row).ok_or_else(|| Error::NonFinite {
-            name: name.to_owned(),
-            location: location(m),
-        })?;
-        if n == 0.0 {
-            return Err(Error::ZeroNorm {
-                name: name.to_owned(),
-                location: location(m),
-            });
-        }
-        let inv = 1.0 / n;
-        for (d, &e) in dst.iter_mut().zip(row) {
-            *d = T::from_f64(Into::<f64>::into(e) * inv);
-        }
-        norms.push(n);
-    }
-    Ok(())
-}
-
-fn dot_f64<T: Float>(a: ndarray::ArrayView1<'_, T>, b: ndarray::ArrayView1<'_, T>) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(&x, &y)| Into::<f64>::into(x) * Into::<f64>::into(y))
-        .sum()
 }
 
 /// One step: returns `c_t` and writes the assignment of the smaller side (`rows`) into
-/// `scratch.assignment`; the bool is true when the shortcut settled it.
+/// `scratch.assignment`; the bool is true when no solver run was needed.
 fn match_step<T: Float>(
     rows: ArrayView2<'_, T>,
     cols: ArrayView2<'_, T>,
     names: (&str, &str),
-    (episode, step): (usize, usize),
+    at: (usize, usize),
     sc: &mut Scratch<T>,
 ) -> Result<(f64, bool)> {
-    normalise(
-        rows,
-        names.0,
-        episode,
-        step,
-        &mut sc.rows_norm,
-        &mut sc.rows,
-    )?;
-    normalise(
-        cols,
-        names.1,
-        episode,
-        step,
-        &mut sc.cols_norm,
-        &mut sc.cols,
-    )?;
+    sc.energy.clear();
+    sc.energy.resize(rows.ncols(), 0.0);
+    sc.rows.load(rows, names.0, at, &mut sc.energy)?;
+    sc.cols.load(cols, names.1, at, &mut sc.energy)?;
     let (nr, nc) = (rows.nrows(), cols.nrows());
+    let (rows_norm, cols_norm) = (&sc.rows.norms, &sc.cols.norms);
+    let exact = |r: usize, c: usize| -> f64 {
+        dot_f64(rows.row(r), cols.row(c)) / (rows_norm[r] * cols_norm[c])
+    };
+
+    // First try to certify the row-wise argmax from a quarter of the dimensions.
+    if sc.prefix.should_try() {
+        let certified =
+            sc.prefix
+                .certify(&sc.rows, &sc.cols, &sc.energy, exact, &mut sc.assignment);
+        sc.prefix.record(certified.is_some());
+        if let Some(total) = certified {
+            return Ok((total / nr as f64, true));
+        }
+    }
+
     if sc.sim.dim() != (nr, nc) {
         sc.sim = Array2::zeros((nr, nc));
     }
     // (nr, d) · (d, nc) -> (nr, nc) cosine matrix.
-    general_mat_mul(T::one(), &sc.rows, &sc.cols.t(), T::zero(), &mut sc.sim);
-
+    T::gemm_nt(sc.rows.unit.view(), sc.cols.unit.view(), &mut sc.sim);
     sc.best.clear();
-    for row in sc.sim.outer_iter() {
-        let mut at = 0;
-        for (j, &x) in row.iter().enumerate() {
-            if x > row[at] {
-                at = j;
-            }
-        }
-        sc.best.push(at);
-    }
+    sc.best.extend(
+        sc.sim
+            .outer_iter()
+            .map(|row| argmax(row.as_slice().unwrap_or(&[]))),
+    );
     sc.taken.clear();
     sc.taken.resize(nc, false);
     let distinct = sc
@@ -205,7 +122,7 @@ fn match_step<T: Float>(
         .assignment
         .iter()
         .enumerate()
-        .map(|(r, &c)| dot_f64(rows.row(r), cols.row(c)) / (sc.rows_norm[r] * sc.cols_norm[c]))
+        .map(|(r, &c)| exact(r, c))
         .sum();
     Ok((total / nr as f64, distinct))
 }
@@ -271,12 +188,12 @@ pub fn matched_cosine<T: Float>(
 
     let mut c = Array2::zeros((b, h));
     let mut perm = permutation.then(|| Array3::from_elem((b, h, mt), -1_i64));
-    let mut shortcut_steps = 0;
+    let mut shortcut_at = Array2::from_elem((b, h), false);
     for (k, result) in results.into_iter().enumerate() {
         let (value, shortcut, assignment) = result?;
         let (e, t) = (k / h, k % h);
         c[[e, t]] = value;
-        shortcut_steps += usize::from(shortcut);
+        shortcut_at[[e, t]] = shortcut;
         if let Some(p) = perm.as_mut() {
             let mut lane = p.index_axis_mut(Axis(0), e);
             let mut lane = lane.index_axis_mut(Axis(0), t);
@@ -292,7 +209,7 @@ pub fn matched_cosine<T: Float>(
     Ok(MatchedCosine {
         c,
         permutation: perm,
-        shortcut_steps,
+        shortcut: shortcut_at,
     })
 }
 

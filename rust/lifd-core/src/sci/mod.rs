@@ -10,4 +10,6 @@
 
 pub mod cosine;
 pub mod index;
+pub mod kernels;
 pub mod lsap;
+pub mod prefix;

@@ -1,0 +1,215 @@
+//! Numeric kernels of the SCI: `f64` reductions over `f32`/`f64` tokens, row normalisation and
+//! the `A · Bᵀ` matrix product (faer's GEMM, which dispatches to AVX2/AVX-512 at run time).
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
+use ndarray::{Array2, ArrayView1, ArrayView2, ArrayViewMut2, LinalgScalar};
+
+use crate::{Error, Result};
+
+/// The float types the SCI accepts: `f32` and `f64`.
+pub trait Float: LinalgScalar + Send + Sync + Into<f64> + PartialOrd {
+    /// Unit roundoff of the type (half the machine epsilon).
+    const UNIT_ROUNDOFF: f64;
+    /// Rounds an `f64` to this type.
+    fn from_f64(x: f64) -> Self;
+    /// `out = a · bᵀ` for row-major `a: (m, k)`, `b: (n, k)`, `out: (m, n)`, single-threaded
+    /// (the SCI threads over steps instead).
+    fn gemm_nt(a: ArrayView2<'_, Self>, b: ArrayView2<'_, Self>, out: &mut Array2<Self>);
+}
+
+macro_rules! impl_float {
+    ($t:ty) => {
+        impl Float for $t {
+            const UNIT_ROUNDOFF: f64 = <$t>::EPSILON as f64 / 2.0;
+
+            fn from_f64(x: f64) -> Self {
+                x as $t
+            }
+
+            fn gemm_nt(a: ArrayView2<'_, Self>, b: ArrayView2<'_, Self>, out: &mut Array2<Self>) {
+                gemm_nt_views(a, b, out.view_mut());
+            }
+        }
+    };
+}
+
+fn gemm_nt_views<T>(a: ArrayView2<'_, T>, b: ArrayView2<'_, T>, mut out: ArrayViewMut2<'_, T>)
+where
+    T: faer::traits::ComplexField + LinalgScalar,
+{
+    let ((m, k), (n, _)) = (a.dim(), b.dim());
+    // The SCI's scratch matrices are owned and row-major, so these slices always exist.
+    let (Some(a), Some(b), Some(out)) = (a.as_slice(), b.as_slice(), out.as_slice_mut()) else {
+        unreachable!("gemm_nt is only called on owned row-major scratch matrices");
+    };
+    let fa = MatRef::from_row_major_slice(a, m, k);
+    let fb = MatRef::from_row_major_slice(b, n, k);
+    let fc = MatMut::from_row_major_slice_mut(out, m, n);
+    matmul(fc, Accum::Replace, fa, fb.transpose(), T::one(), Par::Seq);
+}
+
+impl_float!(f32);
+impl_float!(f64);
+
+/// Index of the largest entry (the first of equals); 0 for an empty slice.
+#[must_use]
+pub fn argmax<T: PartialOrd + Copy>(x: &[T]) -> usize {
+    let mut at = 0;
+    for (j, v) in x.iter().enumerate() {
+        if *v > x[at] {
+            at = j;
+        }
+    }
+    at
+}
+
+/// Independent accumulators per reduction: enough to hide the add latency and let the compiler
+/// vectorise the `f64` sums.
+const LANES: usize = 8;
+
+/// `Σ a_k b_k` in `f64` over two equally long slices.
+#[must_use]
+pub fn dot_slices<T: Float>(a: &[T], b: &[T]) -> f64 {
+    let mut acc = [0.0_f64; LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let tail: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(&x, &y)| x.into() * y.into())
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..LANES {
+            acc[k] += Into::<f64>::into(x[k]) * Into::<f64>::into(y[k]);
+        }
+    }
+    acc.iter().sum::<f64>() + tail
+}
+
+/// `Σ a_k b_k` in `f64` over two rows of any stride.
+#[must_use]
+pub fn dot_f64<T: Float>(a: ArrayView1<'_, T>, b: ArrayView1<'_, T>) -> f64 {
+    match (a.as_slice(), b.as_slice()) {
+        (Some(a), Some(b)) => dot_slices(a, b),
+        _ => a
+            .iter()
+            .zip(b)
+            .map(|(&x, &y)| Into::<f64>::into(x) * Into::<f64>::into(y))
+            .sum(),
+    }
+}
+
+/// Euclidean norm in `f64`; `None` when an entry is NaN or infinite. Squares of `f32` entries
+/// cannot overflow an `f64` sum; extreme `f64` entries fall back to a scaled sum.
+#[must_use]
+pub fn norm<T: Float>(x: ArrayView1<'_, T>) -> Option<f64> {
+    let sum = dot_f64(x, x);
+    if sum.is_finite() && sum > 1e-280 {
+        return Some(sum.sqrt());
+    }
+    let mut peak = 0.0_f64;
+    for &e in x {
+        let e: f64 = e.into();
+        if !e.is_finite() {
+            return None;
+        }
+        peak = peak.max(e.abs());
+    }
+    if peak == 0.0 {
+        return Some(0.0);
+    }
+    let scaled: f64 = x
+        .iter()
+        .map(|&e| (Into::<f64>::into(e) / peak).powi(2))
+        .sum();
+    Some(peak * scaled.sqrt())
+}
+
+/// Unit tokens of one step and what the certificate of [`super::prefix`] needs from them.
+#[derive(Debug)]
+pub struct UnitTokens<T> {
+    /// `(M, d)` row-major unit tokens, rounded to `T`.
+    pub unit: Array2<T>,
+    /// `(M,)` norms of the raw tokens, in `f64`.
+    pub norms: Vec<f64>,
+    /// `(M,)` `Σ_k unit[m, k]²` of the rounded unit tokens, in `f64`.
+    pub unit_sq: Vec<f64>,
+}
+
+impl<T: Float> UnitTokens<T> {
+    /// Empty buffers.
+    #[must_use]
+    pub fn new() -> Self {
+        Self {
+            unit: Array2::zeros((0, 0)),
+            norms: Vec::new(),
+            unit_sq: Vec::new(),
+        }
+    }
+
+    /// Checks every token of `tokens: (M, d)`, then stores their norms and unit versions; adds
+    /// each unit token's squares into `energy: (d,)`.
+    ///
+    /// # Errors
+    /// [`Error::NonFinite`] or [`Error::ZeroNorm`] naming the first bad token.
+    pub fn load(
+        &mut self,
+        tokens: ArrayView2<'_, T>,
+        name: &str,
+        (episode, step): (usize, usize),
+        energy: &mut [f64],
+    ) -> Result<()> {
+        let location = |m: usize| format!("episode {episode}, step {step}, token {m}");
+        if self.unit.dim() != tokens.dim() {
+            self.unit = Array2::zeros(tokens.dim());
+        }
+        self.norms.clear();
+        self.unit_sq.clear();
+        for (m, (row, mut dst)) in tokens
+            .outer_iter()
+            .zip(self.unit.outer_iter_mut())
+            .enumerate()
+        {
+            let n = norm(row).ok_or_else(|| Error::NonFinite {
+                name: name.to_owned(),
+                location: location(m),
+            })?;
+            if n == 0.0 {
+                return Err(Error::ZeroNorm {
+                    name: name.to_owned(),
+                    location: location(m),
+                });
+            }
+            let inv = 1.0 / n;
+            let mut sq = 0.0_f64;
+            let mut put = |d: &mut T, e: &mut f64, x: T| {
+                *d = T::from_f64(Into::<f64>::into(x) * inv);
+                let u: f64 = (*d).into();
+                *e += u * u;
+                sq += u * u;
+            };
+            match (dst.as_slice_mut(), row.as_slice()) {
+                (Some(dst), Some(src)) => {
+                    for ((d, e), &x) in dst.iter_mut().zip(energy.iter_mut()).zip(src) {
+                        put(d, e, x);
+                    }
+                }
+                (_, _) => {
+                    for ((d, e), &x) in dst.iter_mut().zip(energy.iter_mut()).zip(row) {
+                        put(d, e, x);
+                    }
+                }
+            }
+            self.norms.push(n);
+            self.unit_sq.push(sq);
+        }
+        Ok(())
+    }
+}
+
+impl<T: Float> Default for UnitTokens<T> {
+    fn default() -> Self {
+        Self::new()
+    }
+}
