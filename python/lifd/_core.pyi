@@ -2,6 +2,7 @@
 import numpy as np
 from numpy.typing import NDArray
 
+__all__: list[str]
 __version__: str
 
 def linear_sum_assignment(
@@ -20,4 +21,6 @@ def mask_summary(
     release: int = 24,
     tolerance: float = 1.2,
 ) -> tuple[float, float, int | None, int | None]: ...
-def task_mean(values: list[float], tasks: list[str]) -> tuple[float, list[tuple[str, float, int]]]: ...
+def task_mean(
+    values: list[float], tasks: list[str]
+) -> tuple[float, list[tuple[str, float, int]]]: ...

@@ -2,7 +2,7 @@
 
 ``c_t = (1/M) Σ_m cos(ŝ_{t,Π_t(m)}, s*_{t,m})`` with ``Π_t`` the Hungarian assignment of teacher
 tokens to generated tokens that minimises total cosine distance, and
-``SCI = 1 − mean_{t ≥ W} c_t`` (0-based steps; the paper's 1-based ``t = W+1..H``), ``W = 10``.
+``SCI = 1 - mean_{t ≥ W} c_t`` (0-based steps; the paper's 1-based ``t = W+1..H``), ``W = 10``.
 
 With ``M_gen != M_teacher`` the smaller set is matched into the larger and ``c_t`` averages the
 ``min(M_gen, M_teacher)`` matched pairs (our reading; the paper uses equal counts).
@@ -48,10 +48,10 @@ class EpisodeSci:
 
     Attributes:
         c: (H,) float64 matched cosine ``c_t`` per step.
-        sci: ``1 − mean(c[warmup:])``.
+        sci: ``1 - mean(c[warmup:])``.
         warmup: the ``W`` used.
         permutation: (H, M_teacher) int64, the generated token matched to each teacher token
-            (−1 where unmatched), when asked for; else None.
+            (-1 where unmatched), when asked for; else None.
         shortcut_steps: steps whose assignment needed no solver (every row's best column was
             distinct, which is then provably optimal).
     """
@@ -64,7 +64,7 @@ class EpisodeSci:
 
     @property
     def stepwise(self) -> NDArray[np.float64]:
-        """(H,) stepwise ``SCI_t = 1 − c_t``."""
+        """(H,) stepwise ``SCI_t = 1 - c_t``."""
         return 1.0 - self.c
 
 
@@ -200,7 +200,7 @@ def linear_sum_assignment(
         optimum of ``scipy.optimize.linear_sum_assignment``.
 
     Raises:
-        NonFiniteError: NaN or −inf (+inf when maximising).
+        NonFiniteError: NaN or -inf (+inf when maximising).
         InfeasibleAssignmentError: every complete assignment uses a forbidden pair.
     """
     return _core.linear_sum_assignment(_array(cost), maximize)
@@ -231,7 +231,7 @@ class MaskSummary:
         sci_pre: mean ``SCI_t`` over the pre-mask steps.
         delta_mask: ``ΔSCI_mask``, the masked mean minus ``sci_pre``.
         recovery_step: first step after release with ``SCI_t <= tolerance · SCI_pre``.
-        t_rec: ``recovery_step − release``; None when the curve never recovers.
+        t_rec: ``recovery_step - release``; None when the curve never recovers.
     """
 
     sci_pre: float
@@ -240,13 +240,11 @@ class MaskSummary:
     t_rec: int | None
 
 
-def mask_summary(
-    stepwise: ArrayLike, protocol: MaskProtocol = MaskProtocol()
-) -> MaskSummary:
+def mask_summary(stepwise: ArrayLike, protocol: MaskProtocol = MaskProtocol()) -> MaskSummary:
     """``SCI_pre``, ``ΔSCI_mask``, recovery step and ``T_rec`` of a stepwise SCI curve.
 
     Args:
-        stepwise: (H,) ``SCI_t = 1 − c_t`` (e.g. :attr:`EpisodeSci.stepwise`).
+        stepwise: (H,) ``SCI_t = 1 - c_t`` (e.g. :attr:`EpisodeSci.stepwise`).
         protocol: which steps to read.
 
     Returns:

@@ -194,7 +194,7 @@ fn unbatch<T: numpy::Element, D: ndarray::RemoveAxis>(
 /// Returns:
 ///     float64 (B,) array of SCI values (one per episode; B = 1 for a (H,) input).
 #[pyfunction]
-#[pyo3(signature = (c, warmup = index::DEFAULT_WARMUP))]
+#[pyo3(signature = (c, warmup = 10))]
 fn sci_from_cosine<'py>(
     py: Python<'py>,
     c: numpy::PyReadonlyArrayDyn<'py, f64>,

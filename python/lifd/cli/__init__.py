@@ -1,0 +1,1 @@
+"""The ``lifd`` command line: one entry point with subcommands (``lifd --help`` lists them)."""

@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# Sets up everything lifd needs, idempotently and quickly when run again:
+#   1. the Debian packages MuJoCo's offscreen rendering needs (EGL, Mesa),
+#   2. a virtual environment at .venv with the pinned dependencies of requirements.txt,
+#   3. the native core (rust/lifd-py) built in release mode and installed into .venv.
+# Called by `make setup`, which every other make target runs first.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+say() { printf '[setup] %s\n' "$*"; }
+
+# 1. System packages, only when missing (needs root or sudo to install).
+packages=(libegl1 libegl-mesa0 libgl1-mesa-dri)
+missing=()
+for p in "${packages[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if ((${#missing[@]})); then
+  if [ "$(id -u)" = 0 ]; then sudo=(); elif command -v sudo >/dev/null; then sudo=(sudo); else sudo=(false); fi
+  say "installing ${missing[*]} (MuJoCo offscreen rendering)"
+  if ! { "${sudo[@]}" apt-get update -qq && DEBIAN_FRONTEND=noninteractive "${sudo[@]}" apt-get install -y -qq "${missing[@]}" >/dev/null; }; then
+    say "warning: could not install ${missing[*]}; rendering tests will be skipped"
+  fi
+fi
+
+# 2. Virtual environment and pinned Python dependencies.
+python=${PYTHON:-python3}
+if [ ! -x .venv/bin/python ]; then
+  "$python" -c 'import sys; sys.exit(sys.version_info < (3, 10))' \
+    || { echo "[setup] error: $python is older than Python 3.10" >&2; exit 1; }
+  say "creating .venv with $("$python" --version)"
+  "$python" -m venv .venv
+fi
+stamp=".venv/.requirements-$(sha256sum requirements.txt | cut -c1-16)"
+if [ ! -f "$stamp" ]; then
+  say "installing pinned dependencies (requirements.txt; the first run downloads torch)"
+  .venv/bin/python -m pip install -q --upgrade pip
+  .venv/bin/python -m pip install -q -r requirements.txt
+  rm -f .venv/.requirements-*
+  touch "$stamp"
+fi
+
+# 3. The native core; cargo rebuilds only what changed.
+command -v cargo >/dev/null || { echo "[setup] error: cargo (Rust) is required" >&2; exit 1; }
+say "building the native core (release)"
+log=.venv/.native-build.log
+if ! VIRTUAL_ENV="$PWD/.venv" .venv/bin/maturin develop --release >"$log" 2>&1; then
+  cat "$log" >&2
+  echo "[setup] error: building the native core failed (log above, also in $log)" >&2
+  exit 1
+fi
+.venv/bin/python -c 'import lifd._core' \
+  || { echo "[setup] error: lifd._core did not build" >&2; exit 1; }
