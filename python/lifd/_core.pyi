@@ -2,7 +2,15 @@
 import numpy as np
 from numpy.typing import NDArray
 
-__all__: list[str]
+__all__ = [
+    "__version__",
+    "linear_sum_assignment",
+    "mask_summary",
+    "matched_cosine",
+    "sci_from_cosine",
+    "task_mean",
+]
+
 __version__: str
 
 def linear_sum_assignment(

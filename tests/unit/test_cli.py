@@ -1,0 +1,86 @@
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from lifd.cli.main import main
+from lifd.sci import scene_contradiction
+
+
+def test_help_lists_every_subcommand(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    for command in ("demo", "config", "sci"):
+        assert command in out
+
+
+def test_demo_scores_the_weak_memory_arm_worse(tmp_path, capsys):
+    out_path = tmp_path / "demo.json"
+    assert main(["demo", "--out", str(out_path)]) == 0
+    text = capsys.readouterr().out
+    assert "Stepwise SCI_t" in text
+    assert "Summaries" in text
+    result = json.loads(out_path.read_text())
+    strong, weak = result["arms"]["strong memory"], result["arms"]["weak memory"]
+    assert result["M"] == 16
+    assert result["d"] == 64
+    assert weak["sci"] > strong["sci"] > 0.0
+    assert weak["delta_sci_mask"] > strong["delta_sci_mask"] > 0.0
+    assert strong["t_rec"] is not None
+    assert strong["t_rec"] <= weak["t_rec"]
+
+
+def test_demo_follows_the_preset_and_overrides(tmp_path):
+    out_path = tmp_path / "demo.json"
+    args = ["demo", "--preset", "tiny", "--set", "teacher.num_queries=8", "--out", str(out_path)]
+    assert main(args) == 0
+    assert json.loads(out_path.read_text())["M"] == 8
+
+
+def test_config_show_applies_overrides(capsys):
+    assert main(["config", "show", "--preset", "base", "--set", "imagine.dit_depth=3"]) == 0
+    shown = yaml.safe_load(capsys.readouterr().out)
+    assert shown["imagine"]["dit_depth"] == 3
+    assert shown["teacher"]["num_queries"] == 64
+
+
+def test_config_save_then_demo_loads_it(tmp_path):
+    cfg_path = tmp_path / "cfg.yaml"
+    assert main(["config", "save", str(cfg_path), "--set", "teacher.num_queries=4"]) == 0
+    out_path = tmp_path / "demo.json"
+    assert main(["demo", "--config", str(cfg_path), "--out", str(out_path)]) == 0
+    assert json.loads(out_path.read_text())["M"] == 4
+
+
+def test_bad_override_is_a_clear_error_not_a_traceback(capsys):
+    assert main(["config", "show", "--set", "imagine.no_such_field=1"]) == 2
+    err = capsys.readouterr().err
+    assert "no_such_field" in err
+    assert "Traceback" not in err
+
+
+def test_sci_command_matches_the_library(tmp_path, capsys):
+    rng = np.random.default_rng(3)
+    g = rng.standard_normal((2, 14, 6, 8)).astype(np.float32)
+    t = rng.standard_normal((2, 14, 6, 8)).astype(np.float32)
+    np.save(tmp_path / "g.npy", g)
+    np.save(tmp_path / "t.npy", t)
+    json_path = tmp_path / "sci.json"
+    argv = ["sci", str(tmp_path / "g.npy"), str(tmp_path / "t.npy"), "--json", str(json_path)]
+    assert main(argv) == 0
+    rows = json.loads(json_path.read_text())
+    for b in range(2):
+        expected = scene_contradiction(g[b], t[b]).sci
+        assert rows[b]["sci"] == pytest.approx(expected, abs=1e-12)
+
+
+def test_sci_command_reports_missing_and_mismatched_files(tmp_path, capsys):
+    assert main(["sci", str(tmp_path / "nope.npy"), str(tmp_path / "nope.npy")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    np.save(tmp_path / "a.npy", np.ones((12, 3, 4), dtype=np.float32))
+    np.save(tmp_path / "b.npy", np.ones((12, 3, 5), dtype=np.float32))
+    assert main(["sci", str(tmp_path / "a.npy"), str(tmp_path / "b.npy")]) == 2
+    assert "token width" in capsys.readouterr().err
