@@ -173,6 +173,12 @@ fn matched_cosine<'py>(
     PyTuple::new(py, [c, perm, shortcut])
 }
 
+/// A step index or count from Python: negative values are refused by name.
+fn step_index(t: i64, what: &str) -> PyResult<usize> {
+    usize::try_from(t)
+        .map_err(|_| InvalidInputError::new_err(format!("{what} must be >= 0, got {t}")))
+}
+
 fn unbatch<T: numpy::Element, D: ndarray::RemoveAxis>(
     py: Python<'_>,
     a: ndarray::Array<T, D>,
@@ -198,8 +204,9 @@ fn unbatch<T: numpy::Element, D: ndarray::RemoveAxis>(
 fn sci_from_cosine<'py>(
     py: Python<'py>,
     c: numpy::PyReadonlyArrayDyn<'py, f64>,
-    warmup: usize,
+    warmup: i64,
 ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    let warmup = step_index(warmup, "warmup")?;
     let v = c.as_array();
     let v = match v.ndim() {
         1 => v.insert_axis(Axis(0)),
@@ -231,15 +238,18 @@ fn sci_from_cosine<'py>(
 #[pyo3(signature = (sci_t, pre = vec![0, 4, 8], mask = vec![12, 16, 20, 24], release = 24, tolerance = 1.2))]
 fn mask_summary(
     sci_t: PyReadonlyArray1<'_, f64>,
-    pre: Vec<usize>,
-    mask: Vec<usize>,
-    release: usize,
+    pre: Vec<i64>,
+    mask: Vec<i64>,
+    release: i64,
     tolerance: f64,
 ) -> PyResult<(f64, f64, Option<usize>, Option<usize>)> {
+    let steps = |v: Vec<i64>, what: &str| -> PyResult<Vec<usize>> {
+        v.into_iter().map(|t| step_index(t, what)).collect()
+    };
     let protocol = MaskProtocol {
-        pre,
-        mask,
-        release,
+        pre: steps(pre, "pre-mask step")?,
+        mask: steps(mask, "mask step")?,
+        release: step_index(release, "release step")?,
         tolerance,
     };
     let m = raise(index::mask_summary(sci_t.as_array(), &protocol))?;
@@ -256,11 +266,6 @@ fn mask_summary(
 ///     (overall, [(task, mean, count), ...]) with tasks in order of first appearance.
 #[pyfunction]
 fn task_mean(values: Vec<f64>, tasks: Vec<String>) -> PyResult<(f64, Vec<TaskEntry>)> {
-    if values.is_empty() && tasks.is_empty() {
-        return Err(InvalidInputError::new_err(
-            "task_mean needs at least one value",
-        ));
-    }
     let t = raise(index::task_mean(&values, &tasks))?;
     Ok((t.overall, t.per_task))
 }

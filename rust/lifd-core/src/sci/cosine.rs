@@ -75,9 +75,13 @@ fn match_step<T: Float>(
     sc.rows.load(rows, names.0, at, &mut sc.energy)?;
     sc.cols.load(cols, names.1, at, &mut sc.energy)?;
     let (nr, nc) = (rows.nrows(), cols.nrows());
-    let (rows_norm, cols_norm) = (&sc.rows.norms, &sc.cols.norms);
+    let (ru, cu) = (&sc.rows, &sc.cols);
     let exact = |r: usize, c: usize| -> f64 {
-        dot_f64(rows.row(r), cols.row(c)) / (rows_norm[r] * cols_norm[c])
+        if T::EXACT_FROM_RAW {
+            dot_f64(rows.row(r), cols.row(c)) / (ru.norms[r] * cu.norms[c])
+        } else {
+            dot_f64(ru.unit.row(r), cu.unit.row(c))
+        }
     };
 
     // First try to certify the row-wise argmax from a quarter of the dimensions.

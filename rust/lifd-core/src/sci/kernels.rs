@@ -11,6 +11,10 @@ use crate::{Error, Result};
 pub trait Float: LinalgScalar + Send + Sync + Into<f64> + PartialOrd {
     /// Unit roundoff of the type (half the machine epsilon).
     const UNIT_ROUNDOFF: f64;
+    /// Whether unit tokens of this type are too coarse for the exact `c_t`, which is then taken
+    /// from the raw tokens and their norms (safe for `f32`: its squares cannot overflow `f64`).
+    /// For `f64` the unit tokens themselves are exact to rounding and immune to overflow.
+    const EXACT_FROM_RAW: bool;
     /// Rounds an `f64` to this type.
     fn from_f64(x: f64) -> Self;
     /// `out = a · bᵀ` for row-major `a: (m, k)`, `b: (n, k)`, `out: (m, n)`, single-threaded
@@ -22,6 +26,7 @@ macro_rules! impl_float {
     ($t:ty) => {
         impl Float for $t {
             const UNIT_ROUNDOFF: f64 = <$t>::EPSILON as f64 / 2.0;
+            const EXACT_FROM_RAW: bool = std::mem::size_of::<$t>() < 8;
 
             fn from_f64(x: f64) -> Self {
                 x as $t
@@ -182,25 +187,29 @@ impl<T: Float> UnitTokens<T> {
                 });
             }
             let inv = 1.0 / n;
-            let mut sq = 0.0_f64;
-            let mut put = |d: &mut T, e: &mut f64, x: T| {
-                *d = T::from_f64(Into::<f64>::into(x) * inv);
-                let u: f64 = (*d).into();
-                *e += u * u;
-                sq += u * u;
-            };
-            match (dst.as_slice_mut(), row.as_slice()) {
-                (Some(dst), Some(src)) => {
-                    for ((d, e), &x) in dst.iter_mut().zip(energy.iter_mut()).zip(src) {
-                        put(d, e, x);
-                    }
+            // Three simple loops rather than one fused one: each vectorises on its own (a
+            // running scalar sum would pin the whole loop to one lane), and the unit token is
+            // still in L1 for the second and third.
+            if !inv.is_finite() {
+                // A subnormal norm: 1/n overflows, so divide instead (rare, slower).
+                for (d, &x) in dst.iter_mut().zip(row) {
+                    *d = T::from_f64(Into::<f64>::into(x) / n);
                 }
-                (_, _) => {
-                    for ((d, e), &x) in dst.iter_mut().zip(energy.iter_mut()).zip(row) {
-                        put(d, e, x);
-                    }
+            } else if let (Some(dst), Some(src)) = (dst.as_slice_mut(), row.as_slice()) {
+                for (d, &x) in dst.iter_mut().zip(src) {
+                    *d = T::from_f64(Into::<f64>::into(x) * inv);
+                }
+            } else {
+                for (d, &x) in dst.iter_mut().zip(row) {
+                    *d = T::from_f64(Into::<f64>::into(x) * inv);
                 }
             }
+            let unit = dst.as_slice().unwrap_or(&[]);
+            for (e, &u) in energy.iter_mut().zip(unit) {
+                let u: f64 = u.into();
+                *e += u * u;
+            }
+            let sq = dot_slices(unit, unit);
             self.norms.push(n);
             self.unit_sq.push(sq);
         }
