@@ -26,7 +26,8 @@ pub struct Workspace {
     path: Vec<usize>,
     col_for_row: Vec<usize>,
     row_for_col: Vec<usize>,
-    remaining: Vec<usize>,
+    key: Vec<f64>,
+    settled: Vec<f64>,
     visited_rows: Vec<usize>,
     visited_cols: Vec<usize>,
 }
@@ -84,7 +85,11 @@ impl Workspace {
         self.path.resize(cols, NONE);
         self.visited_rows.clear();
         self.visited_cols.clear();
+        self.reduce_rows(rows, cols)?;
         for start in 0..rows {
+            if self.col_for_row[start] != NONE {
+                continue;
+            }
             let (sink, min_val) = self.shortest_path(start, cols)?;
             self.update_duals(start, min_val);
             self.augment(start, sink);
@@ -92,16 +97,47 @@ impl Workspace {
         Ok(())
     }
 
+    /// Row reduction: `u_i = min_j c_ij`, `v = 0`, and each row takes its cheapest column when
+    /// that column is still free. Reduced costs stay non-negative, matched pairs are tight and
+    /// every column with `v_j != 0` is matched, so the duals are feasible for the rectangular
+    /// problem too and the augmenting phase that follows stays exact. (Column reduction would
+    /// be stronger for square matrices but breaks `v_j <= 0` on unmatched columns when
+    /// `rows < cols`.) Rows whose cheapest columns are all distinct finish here.
+    fn reduce_rows(&mut self, rows: usize, cols: usize) -> Result<()> {
+        for i in 0..rows {
+            let row = &self.cost[i * cols..(i + 1) * cols];
+            let mut at = 0;
+            for (j, &c) in row.iter().enumerate() {
+                if c < row[at] {
+                    at = j;
+                }
+            }
+            if row[at] == f64::INFINITY {
+                return Err(Error::Infeasible);
+            }
+            self.u[i] = row[at];
+            if self.row_for_col[at] == NONE {
+                self.row_for_col[at] = i;
+                self.col_for_row[i] = at;
+            }
+        }
+        Ok(())
+    }
+
     /// Dijkstra over columns from the free row `start`; returns the free column reached first
     /// (the sink) and the length of the shortest augmenting path.
+    ///
+    /// Each step relaxes every column with one branch-free pass over contiguous arrays (settled
+    /// columns carry `+inf` in `settled` and never change), then takes the nearest unsettled
+    /// column with a second pass; both vectorise, which beats walking a shrinking index list.
     fn shortest_path(&mut self, start: usize, cols: usize) -> Result<(usize, f64)> {
-        // Every remaining column's tentative distance was touched, not only the visited ones.
         self.shortest.fill(f64::INFINITY);
+        self.key.clear();
+        self.key.resize(cols, f64::INFINITY);
+        self.settled.clear();
+        self.settled.resize(cols, 0.0);
         self.visited_cols.clear();
         self.visited_rows.clear();
-        // Reverse order makes ties resolve toward low column indices, as scipy does.
-        self.remaining.clear();
-        self.remaining.extend((0..cols).rev());
 
         let mut min_val = 0.0_f64;
         let mut i = start;
@@ -109,26 +145,27 @@ impl Workspace {
             self.visited_rows.push(i);
             let row = &self.cost[i * cols..(i + 1) * cols];
             let base = min_val - self.u[i];
-            let mut lowest = f64::INFINITY;
-            let mut lowest_at = NONE;
-            for (at, &j) in self.remaining.iter().enumerate() {
-                let reduced = base + row[j] - self.v[j];
-                if reduced < self.shortest[j] {
-                    self.path[j] = i;
-                    self.shortest[j] = reduced;
-                }
-                let s = self.shortest[j];
-                // Prefer a free column among equals: it ends the search sooner.
-                if s < lowest || (s <= lowest && self.row_for_col[j] == NONE) {
-                    lowest = s;
-                    lowest_at = at;
-                }
+            let lanes = row.iter().zip(&self.v).zip(&self.settled);
+            let state = self
+                .shortest
+                .iter_mut()
+                .zip(self.key.iter_mut())
+                .zip(self.path.iter_mut());
+            for (((&c, &vj), &done), ((sh, key), path)) in lanes.zip(state) {
+                let reduced = base + c - vj + done;
+                let better = reduced < *sh;
+                *sh = if better { reduced } else { *sh };
+                *key = if better { reduced } else { *key };
+                *path = if better { i } else { *path };
             }
+            let lowest = self.key.iter().copied().fold(f64::INFINITY, f64::min);
             if lowest == f64::INFINITY {
                 return Err(Error::Infeasible);
             }
+            let j = self.key.iter().position(|&k| k <= lowest).unwrap_or(0);
             min_val = lowest;
-            let j = self.remaining.swap_remove(lowest_at);
+            self.key[j] = f64::INFINITY;
+            self.settled[j] = f64::INFINITY;
             self.visited_cols.push(j);
             if self.row_for_col[j] == NONE {
                 return Ok((j, min_val));
