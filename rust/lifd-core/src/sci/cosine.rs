@@ -13,7 +13,7 @@
 use ndarray::{s, Array2, Array3, ArrayView2, ArrayView4, Axis};
 use rayon::prelude::*;
 
-use super::kernels::{argmax, dot_f64, Float, UnitTokens};
+use super::kernels::{argmax, dot_f64, Float, Tokens};
 use super::lsap::{solve_row_major, Workspace};
 use super::prefix::PrefixBound;
 use crate::{Error, Result};
@@ -32,8 +32,8 @@ pub struct MatchedCosine {
 
 /// Per-thread buffers, so a step allocates nothing once the thread has seen one step.
 struct Scratch<T> {
-    rows: UnitTokens<T>,
-    cols: UnitTokens<T>,
+    rows: Tokens<T>,
+    cols: Tokens<T>,
     energy: Vec<f64>,
     sim: Array2<T>,
     cost: Vec<f64>,
@@ -47,8 +47,8 @@ struct Scratch<T> {
 impl<T: Float> Scratch<T> {
     fn new() -> Self {
         Self {
-            rows: UnitTokens::new(),
-            cols: UnitTokens::new(),
+            rows: Tokens::new(),
+            cols: Tokens::new(),
             energy: Vec::new(),
             sim: Array2::zeros((0, 0)),
             cost: Vec::new(),
@@ -72,29 +72,32 @@ fn match_step<T: Float>(
 ) -> Result<(f64, bool)> {
     sc.energy.clear();
     sc.energy.resize(rows.ncols(), 0.0);
-    sc.rows.load(rows, names.0, at, &mut sc.energy)?;
-    sc.cols.load(cols, names.1, at, &mut sc.energy)?;
+    sc.rows.measure(rows, names.0, at, &mut sc.energy)?;
+    sc.cols.measure(cols, names.1, at, &mut sc.energy)?;
     let (nr, nc) = (rows.nrows(), cols.nrows());
-    let (ru, cu) = (&sc.rows, &sc.cols);
-    let exact = |r: usize, c: usize| -> f64 {
-        if T::EXACT_FROM_RAW {
-            dot_f64(rows.row(r), cols.row(c)) / (ru.norms[r] * cu.norms[c])
-        } else {
-            dot_f64(ru.unit.row(r), cu.unit.row(c))
-        }
-    };
 
-    // First try to certify the row-wise argmax from a quarter of the dimensions.
-    if sc.prefix.should_try() {
-        let certified =
-            sc.prefix
-                .certify(&sc.rows, &sc.cols, &sc.energy, exact, &mut sc.assignment);
+    // First try to certify the row-wise argmax from a quarter of the dimensions, reading the
+    // raw tokens in place (no unit copies are made unless this fails).
+    if sc.rows.normal_range && sc.cols.normal_range && sc.prefix.should_try() {
+        let (ru, cu) = (&sc.rows, &sc.cols);
+        let exact = |r: usize, c: usize| -> f64 {
+            dot_f64(rows.row(r), cols.row(c)) / (ru.norms[r] * cu.norms[c])
+        };
+        let certified = sc.prefix.certify(
+            (rows, ru),
+            (cols, cu),
+            &sc.energy,
+            exact,
+            &mut sc.assignment,
+        );
         sc.prefix.record(certified.is_some());
         if let Some(total) = certified {
             return Ok((total / nr as f64, true));
         }
     }
 
+    sc.rows.normalise(rows);
+    sc.cols.normalise(cols);
     if sc.sim.dim() != (nr, nc) {
         sc.sim = Array2::zeros((nr, nc));
     }
@@ -122,6 +125,14 @@ fn match_step<T: Float>(
             .extend(sc.sim.iter().map(|&x| -Into::<f64>::into(x)));
         solve_row_major(&sc.cost, nr, nc, &mut sc.lsap, &mut sc.assignment)?;
     }
+    let (ru, cu) = (&sc.rows, &sc.cols);
+    let exact = |r: usize, c: usize| -> f64 {
+        if T::EXACT_FROM_RAW {
+            dot_f64(rows.row(r), cols.row(c)) / (ru.norms[r] * cu.norms[c])
+        } else {
+            dot_f64(ru.unit.row(r), cu.unit.row(c))
+        }
+    };
     let total: f64 = sc
         .assignment
         .iter()

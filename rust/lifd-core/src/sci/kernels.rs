@@ -131,34 +131,38 @@ pub fn norm<T: Float>(x: ArrayView1<'_, T>) -> Option<f64> {
     Some(peak * scaled.sqrt())
 }
 
-/// Unit tokens of one step and what the certificate of [`super::prefix`] needs from them.
+/// One step's token set: norms always, unit tokens only when the full matrix is needed.
 #[derive(Debug)]
-pub struct UnitTokens<T> {
-    /// `(M, d)` row-major unit tokens, rounded to `T`.
-    pub unit: Array2<T>,
-    /// `(M,)` norms of the raw tokens, in `f64`.
+pub struct Tokens<T> {
+    /// `(M,)` Euclidean norms of the raw tokens, in `f64`.
     pub norms: Vec<f64>,
-    /// `(M,)` `Σ_k unit[m, k]²` of the rounded unit tokens, in `f64`.
-    pub unit_sq: Vec<f64>,
+    /// `(M,)` `Σ_k x_k²` of the raw tokens in `f64` (`norms²` up to rounding).
+    pub sq: Vec<f64>,
+    /// Whether every `sq` is a normal positive `f64`, so raw dot products divided by the norms
+    /// neither overflow nor underflow (always true for `f32` input).
+    pub normal_range: bool,
+    /// `(M, d)` row-major unit tokens, rounded to `T`; filled by [`Tokens::normalise`].
+    pub unit: Array2<T>,
 }
 
-impl<T: Float> UnitTokens<T> {
+impl<T: Float> Tokens<T> {
     /// Empty buffers.
     #[must_use]
     pub fn new() -> Self {
         Self {
-            unit: Array2::zeros((0, 0)),
             norms: Vec::new(),
-            unit_sq: Vec::new(),
+            sq: Vec::new(),
+            normal_range: true,
+            unit: Array2::zeros((0, 0)),
         }
     }
 
-    /// Checks every token of `tokens: (M, d)`, then stores their norms and unit versions; adds
-    /// each unit token's squares into `energy: (d,)`.
+    /// Checks every token of `tokens: (M, d)` and stores its norm; adds each token's squares,
+    /// divided by its squared norm, into `energy: (d,)`.
     ///
     /// # Errors
     /// [`Error::NonFinite`] or [`Error::ZeroNorm`] naming the first bad token.
-    pub fn load(
+    pub fn measure(
         &mut self,
         tokens: ArrayView2<'_, T>,
         name: &str,
@@ -166,16 +170,10 @@ impl<T: Float> UnitTokens<T> {
         energy: &mut [f64],
     ) -> Result<()> {
         let location = |m: usize| format!("episode {episode}, step {step}, token {m}");
-        if self.unit.dim() != tokens.dim() {
-            self.unit = Array2::zeros(tokens.dim());
-        }
         self.norms.clear();
-        self.unit_sq.clear();
-        for (m, (row, mut dst)) in tokens
-            .outer_iter()
-            .zip(self.unit.outer_iter_mut())
-            .enumerate()
-        {
+        self.sq.clear();
+        self.normal_range = true;
+        for (m, row) in tokens.outer_iter().enumerate() {
             let n = norm(row).ok_or_else(|| Error::NonFinite {
                 name: name.to_owned(),
                 location: location(m),
@@ -186,10 +184,41 @@ impl<T: Float> UnitTokens<T> {
                     location: location(m),
                 });
             }
+            let sq = dot_f64(row, row);
+            self.normal_range &= sq.is_finite() && sq > 1e-280;
+            // The token is in L1 now; a second loop keeps both vectorised.
+            let inv_sq = 1.0 / sq;
+            match row.as_slice() {
+                Some(src) => {
+                    for (e, &x) in energy.iter_mut().zip(src) {
+                        let x: f64 = x.into();
+                        *e += x * x * inv_sq;
+                    }
+                }
+                None => {
+                    for (e, &x) in energy.iter_mut().zip(row) {
+                        let x: f64 = x.into();
+                        *e += x * x * inv_sq;
+                    }
+                }
+            }
+            self.norms.push(n);
+            self.sq.push(sq);
+        }
+        Ok(())
+    }
+
+    /// Writes the unit tokens of `tokens: (M, d)`, whose norms [`Tokens::measure`] stored.
+    pub fn normalise(&mut self, tokens: ArrayView2<'_, T>) {
+        if self.unit.dim() != tokens.dim() {
+            self.unit = Array2::zeros(tokens.dim());
+        }
+        for ((row, mut dst), &n) in tokens
+            .outer_iter()
+            .zip(self.unit.outer_iter_mut())
+            .zip(&self.norms)
+        {
             let inv = 1.0 / n;
-            // Three simple loops rather than one fused one: each vectorises on its own (a
-            // running scalar sum would pin the whole loop to one lane), and the unit token is
-            // still in L1 for the second and third.
             if !inv.is_finite() {
                 // A subnormal norm: 1/n overflows, so divide instead (rare, slower).
                 for (d, &x) in dst.iter_mut().zip(row) {
@@ -204,20 +233,11 @@ impl<T: Float> UnitTokens<T> {
                     *d = T::from_f64(Into::<f64>::into(x) * inv);
                 }
             }
-            let unit = dst.as_slice().unwrap_or(&[]);
-            for (e, &u) in energy.iter_mut().zip(unit) {
-                let u: f64 = u.into();
-                *e += u * u;
-            }
-            let sq = dot_slices(unit, unit);
-            self.norms.push(n);
-            self.unit_sq.push(sq);
         }
-        Ok(())
     }
 }
 
-impl<T: Float> Default for UnitTokens<T> {
+impl<T: Float> Default for Tokens<T> {
     fn default() -> Self {
         Self::new()
     }

@@ -14,9 +14,9 @@
 //! always; unrelated tokens fail at the first row, which costs little, and a thread that saw a
 //! failure skips the test for the next [`RETRY_AFTER`] steps.
 
-use ndarray::Array2;
+use ndarray::{s, Array2, ArrayView2};
 
-use super::kernels::{argmax, Float, UnitTokens};
+use super::kernels::{argmax, Float, Tokens};
 
 /// Steps a thread skips the certificate for after it failed once.
 pub const RETRY_AFTER: usize = 16;
@@ -24,10 +24,15 @@ pub const RETRY_AFTER: usize = 16;
 /// Below this token width the full product is cheap enough; the certificate is not tried.
 const MIN_WIDTH: usize = 32;
 
+/// Dimensions are chosen in blocks of this many adjacent ones (64 bytes of `f32`).
+pub const BLOCK: usize = 16;
+
 /// Reusable buffers and the retry state of one thread.
 #[derive(Debug)]
 pub struct PrefixBound<T> {
-    dims: Vec<usize>,
+    block_energy: Vec<f64>,
+    order: Vec<usize>,
+    blocks: Vec<(usize, usize)>,
     rows_k: Array2<T>,
     cols_k: Array2<T>,
     rows_rest: Vec<f64>,
@@ -48,7 +53,9 @@ impl<T: Float> PrefixBound<T> {
     #[must_use]
     pub fn new() -> Self {
         Self {
-            dims: Vec::new(),
+            block_energy: Vec::new(),
+            order: Vec::new(),
+            blocks: Vec::new(),
             rows_k: Array2::zeros((0, 0)),
             cols_k: Array2::zeros((0, 0)),
             rows_rest: Vec::new(),
@@ -75,33 +82,34 @@ impl<T: Float> PrefixBound<T> {
         }
     }
 
-    /// Tries to certify the row-wise argmax of `rows · colsᵀ` as the optimal assignment.
+    /// Tries to certify the row-wise argmax of the cosine matrix as the optimal assignment.
     ///
-    /// Args: `rows: (nr, d)` and `cols: (nc, d)` unit tokens; `energy: (d,)` the summed squares
-    /// of both per dimension; `exact(i, j)` the exact `f64` cosine of row `i` and column `j`
-    /// from the raw tokens.
+    /// Args: `rows: ((nr, d) raw tokens, their norms)` and `cols` likewise, with every squared
+    /// norm in the normal `f64` range; `energy: (d,)` the per-dimension squares of the unit
+    /// tokens of both sets; `exact(i, j)` the exact `f64` cosine of row `i` and column `j`.
     ///
     /// Returns `Σ_i exact(i, j*_i)` with `assignment[i] = j*_i`, or `None` when the bound does
     /// not settle the step (then the caller computes the full matrix).
     pub fn certify(
         &mut self,
-        rows: &UnitTokens<T>,
-        cols: &UnitTokens<T>,
+        rows: (ArrayView2<'_, T>, &Tokens<T>),
+        cols: (ArrayView2<'_, T>, &Tokens<T>),
         energy: &[f64],
         exact: impl Fn(usize, usize) -> f64,
         assignment: &mut Vec<usize>,
     ) -> Option<f64> {
-        let ((nr, d), (nc, _)) = (rows.unit.dim(), cols.unit.dim());
+        let ((nr, d), (nc, _)) = (rows.0.dim(), cols.0.dim());
         if d < MIN_WIDTH {
             return None;
         }
-        let k = (d / 4).max(16);
-        self.select_dims(energy, k);
-        gather(rows, &self.dims, &mut self.rows_k, &mut self.rows_rest);
-        gather(cols, &self.dims, &mut self.cols_k, &mut self.cols_rest);
+        self.select_blocks(energy, (d / 4).max(BLOCK));
+        gather(rows, &self.blocks, &mut self.rows_k, &mut self.rows_rest);
+        gather(cols, &self.blocks, &mut self.cols_k, &mut self.cols_rest);
+        let k = self.rows_k.ncols();
         if self.partial.dim() != (nr, nc) {
             self.partial = Array2::zeros((nr, nc));
         }
+        // (nr, k) · (k, nc) -> (nr, nc) prefix cosines.
         T::gemm_nt(self.rows_k.view(), self.cols_k.view(), &mut self.partial);
 
         let margin = 4.0 * (k as f64 + 2.0) * T::UNIT_ROUNDOFF + 1e-6;
@@ -118,11 +126,15 @@ impl<T: Float> PrefixBound<T> {
             let e = exact(i, best);
             let threshold = e - margin;
             let ri = self.rows_rest[i];
+            // Written as "not below" so that a NaN bound counts as beaten, never as settled.
             let beaten = row
                 .iter()
                 .zip(&self.cols_rest)
                 .enumerate()
-                .any(|(j, (&p, &rj))| j != best && Into::<f64>::into(p) + ri * rj >= threshold);
+                .any(|(j, (&p, &rj))| {
+                    let bound = Into::<f64>::into(p) + ri * rj;
+                    j != best && !(bound < threshold)
+                });
             if beaten {
                 return None;
             }
@@ -132,44 +144,62 @@ impl<T: Float> PrefixBound<T> {
         Some(total)
     }
 
-    /// Picks the `k` dimensions with the largest `energy`.
-    fn select_dims(&mut self, energy: &[f64], k: usize) {
-        self.dims.clear();
-        self.dims.extend(0..energy.len());
-        self.dims
-            .select_nth_unstable_by(k - 1, |&a, &b| energy[b].total_cmp(&energy[a]));
-        self.dims.truncate(k);
-        self.dims.sort_unstable();
+    /// Picks the blocks of [`BLOCK`] adjacent dimensions with the largest summed `energy`
+    /// until they hold at least `k` dimensions. Whole blocks keep the gather to a quarter of
+    /// each token's cache lines.
+    fn select_blocks(&mut self, energy: &[f64], k: usize) {
+        let d = energy.len();
+        let count = d.div_ceil(BLOCK);
+        let take = k.div_ceil(BLOCK).min(count);
+        self.block_energy.clear();
+        self.block_energy
+            .extend(energy.chunks(BLOCK).map(|c| c.iter().sum::<f64>()));
+        self.order.clear();
+        self.order.extend(0..count);
+        let e = &self.block_energy;
+        self.order
+            .select_nth_unstable_by(take - 1, |&a, &b| e[b].total_cmp(&e[a]));
+        self.order.truncate(take);
+        self.order.sort_unstable();
+        self.blocks.clear();
+        self.blocks.extend(
+            self.order
+                .iter()
+                .map(|&b| (b * BLOCK, ((b + 1) * BLOCK).min(d))),
+        );
     }
 }
 
-/// Copies the chosen dimensions of each unit token into `out: (n, k)` and writes the norm of
-/// the remaining dimensions into `rest`.
+/// Copies the chosen dimension ranges of each token, scaled to unit norm, into `out: (n, k)`,
+/// and writes the norm of the remaining dimensions of the unit token into `rest`.
 fn gather<T: Float>(
-    tokens: &UnitTokens<T>,
-    dims: &[usize],
+    (raw, tokens): (ArrayView2<'_, T>, &Tokens<T>),
+    blocks: &[(usize, usize)],
     out: &mut Array2<T>,
     rest: &mut Vec<f64>,
 ) {
-    let (n, k) = (tokens.unit.nrows(), dims.len());
+    let n = raw.nrows();
+    let k: usize = blocks.iter().map(|(a, b)| b - a).sum();
     if out.dim() != (n, k) {
         *out = Array2::zeros((n, k));
     }
     rest.clear();
-    for ((token, mut dst), &total) in tokens
-        .unit
-        .outer_iter()
-        .zip(out.outer_iter_mut())
-        .zip(&tokens.unit_sq)
-    {
+    for (m, (token, mut dst)) in raw.outer_iter().zip(out.outer_iter_mut()).enumerate() {
+        let inv = 1.0 / tokens.norms[m];
         let mut kept = 0.0_f64;
-        for (slot, &j) in dst.iter_mut().zip(dims) {
-            let x = token[j];
-            *slot = x;
-            let x: f64 = x.into();
-            kept += x * x;
+        let mut at = 0;
+        let dst = dst.as_slice_mut().unwrap_or(&mut []);
+        for &(a, b) in blocks {
+            for (slot, &x) in dst[at..at + (b - a)].iter_mut().zip(token.slice(s![a..b])) {
+                let x: f64 = x.into();
+                kept += x * x;
+                *slot = T::from_f64(x * inv);
+            }
+            at += b - a;
         }
-        rest.push((total - kept).max(0.0).sqrt());
+        // Both sums are of the same raw squares, so the difference is accurate to rounding.
+        let sq = tokens.sq[m];
+        rest.push(((sq - kept) / sq).max(0.0).sqrt());
     }
 }
 
@@ -189,17 +219,20 @@ mod tests {
         })
     }
 
-    fn units(a: ArrayView2<'_, f64>, energy: &mut [f64]) -> UnitTokens<f64> {
-        let mut u = UnitTokens::new();
-        u.load(a, "x", (0, 0), energy).unwrap();
+    fn measured(a: ArrayView2<'_, f64>, energy: &mut [f64]) -> Tokens<f64> {
+        let mut u = Tokens::new();
+        u.measure(a, "x", (0, 0), energy).unwrap();
         u
     }
 
     fn try_certify(t: &Array2<f64>, g: &Array2<f64>, a: &mut Vec<usize>) -> Option<f64> {
         let mut energy = vec![0.0; t.ncols()];
-        let (tu, gu) = (units(t.view(), &mut energy), units(g.view(), &mut energy));
+        let (tu, gu) = (
+            measured(t.view(), &mut energy),
+            measured(g.view(), &mut energy),
+        );
         let exact = |i: usize, j: usize| t.row(i).dot(&g.row(j)) / (tu.norms[i] * gu.norms[j]);
-        PrefixBound::<f64>::new().certify(&tu, &gu, &energy, exact, a)
+        PrefixBound::<f64>::new().certify((t.view(), &tu), (g.view(), &gu), &energy, exact, a)
     }
 
     #[test]
