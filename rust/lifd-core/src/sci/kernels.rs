@@ -174,9 +174,14 @@ impl<T: Float> Tokens<T> {
         self.sq.clear();
         self.normal_range = true;
         for (m, row) in tokens.outer_iter().enumerate() {
-            let n = norm(row).ok_or_else(|| Error::NonFinite {
-                name: name.to_owned(),
-                location: location(m),
+            let sq = dot_f64(row, row);
+            let normal = sq.is_finite() && sq > 1e-280;
+            // Only extreme or non-finite tokens take the slower, scaled norm.
+            let n = if normal { Some(sq.sqrt()) } else { norm(row) }.ok_or_else(|| {
+                Error::NonFinite {
+                    name: name.to_owned(),
+                    location: location(m),
+                }
             })?;
             if n == 0.0 {
                 return Err(Error::ZeroNorm {
@@ -184,8 +189,7 @@ impl<T: Float> Tokens<T> {
                     location: location(m),
                 });
             }
-            let sq = dot_f64(row, row);
-            self.normal_range &= sq.is_finite() && sq > 1e-280;
+            self.normal_range &= normal;
             // The token is in L1 now; a second loop keeps both vectorised.
             let inv_sq = 1.0 / sq;
             match row.as_slice() {

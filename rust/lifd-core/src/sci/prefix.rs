@@ -16,7 +16,7 @@
 
 use ndarray::{s, Array2, ArrayView2};
 
-use super::kernels::{argmax, Float, Tokens};
+use super::kernels::{argmax, dot_slices, Float, Tokens};
 
 /// Steps a thread skips the certificate for after it failed once.
 pub const RETRY_AFTER: usize = 16;
@@ -117,8 +117,8 @@ impl<T: Float> PrefixBound<T> {
         self.taken.resize(nc, false);
         assignment.clear();
         let mut total = 0.0;
-        for (i, row) in self.partial.outer_iter().enumerate() {
-            let row = row.to_slice()?;
+        for (i, mut row) in self.partial.outer_iter_mut().enumerate() {
+            let row = row.as_slice_mut()?;
             let best = argmax(row);
             if std::mem::replace(&mut self.taken[best], true) {
                 return None;
@@ -126,16 +126,11 @@ impl<T: Float> PrefixBound<T> {
             let e = exact(i, best);
             let threshold = e - margin;
             let ri = self.rows_rest[i];
-            // Written as "not below" so that a NaN bound counts as beaten, never as settled.
-            let beaten = row
-                .iter()
-                .zip(&self.cols_rest)
-                .enumerate()
-                .any(|(j, (&p, &rj))| {
-                    let bound = Into::<f64>::into(p) + ri * rj;
-                    j != best && !(bound < threshold)
-                });
-            if beaten {
+            // The largest bound over the other columns (the row is scratch, so the best one is
+            // knocked out in place). Every input is finite and of unit scale, so no NaN arises.
+            row[best] = T::from_f64(f64::NEG_INFINITY);
+            let top = max_bound(row, &self.cols_rest, ri);
+            if !(top < threshold) {
                 return None;
             }
             assignment.push(best);
@@ -170,6 +165,25 @@ impl<T: Float> PrefixBound<T> {
     }
 }
 
+/// `max_j (p_j + ri · r_j)` in `f64`, in eight independent lanes so that it vectorises.
+fn max_bound<T: Float>(p: &[T], r: &[f64], ri: f64) -> f64 {
+    const LANES: usize = 8;
+    let mut top = [f64::NEG_INFINITY; LANES];
+    let (pc, rc) = (p.chunks_exact(LANES), r.chunks_exact(LANES));
+    let tail = pc
+        .remainder()
+        .iter()
+        .zip(rc.remainder())
+        .map(|(&x, &rj)| Into::<f64>::into(x) + ri * rj)
+        .fold(f64::NEG_INFINITY, f64::max);
+    for (x, rj) in pc.zip(rc) {
+        for k in 0..LANES {
+            top[k] = top[k].max(Into::<f64>::into(x[k]) + ri * rj[k]);
+        }
+    }
+    top.iter().copied().fold(tail, f64::max)
+}
+
 /// Copies the chosen dimension ranges of each token, scaled to unit norm, into `out: (n, k)`,
 /// and writes the norm of the remaining dimensions of the unit token into `rest`.
 fn gather<T: Float>(
@@ -190,10 +204,19 @@ fn gather<T: Float>(
         let mut at = 0;
         let dst = dst.as_slice_mut().unwrap_or(&mut []);
         for &(a, b) in blocks {
-            for (slot, &x) in dst[at..at + (b - a)].iter_mut().zip(token.slice(s![a..b])) {
-                let x: f64 = x.into();
-                kept += x * x;
-                *slot = T::from_f64(x * inv);
+            let span = &mut dst[at..at + (b - a)];
+            if let Some(src) = token.as_slice() {
+                let src = &src[a..b];
+                kept += dot_slices(src, src);
+                for (o, &x) in span.iter_mut().zip(src) {
+                    *o = T::from_f64(Into::<f64>::into(x) * inv);
+                }
+            } else {
+                for (o, &x) in span.iter_mut().zip(token.slice(s![a..b])) {
+                    let x: f64 = x.into();
+                    kept += x * x;
+                    *o = T::from_f64(x * inv);
+                }
             }
             at += b - a;
         }
