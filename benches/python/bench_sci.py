@@ -54,6 +54,9 @@ def baseline(g: NDArray[np.floating], t: NDArray[np.floating]) -> NDArray[np.flo
 
 
 def best_of(repeat: int, fn: object, *args: object) -> tuple[float, object]:
+    # OpenBLAS worker threads spin for a while after numpy's last matrix product and would
+    # steal a core from whatever runs next; let them go to sleep first.
+    time.sleep(0.5)
     best, out = float("inf"), None
     for _ in range(repeat):
         start = time.perf_counter()

@@ -130,7 +130,7 @@ impl<T: Float> PrefixBound<T> {
             // knocked out in place). Every input is finite and of unit scale, so no NaN arises.
             row[best] = T::from_f64(f64::NEG_INFINITY);
             let top = max_bound(row, &self.cols_rest, ri);
-            if !(top < threshold) {
+            if top.partial_cmp(&threshold) != Some(std::cmp::Ordering::Less) {
                 return None;
             }
             assignment.push(best);
