@@ -412,6 +412,33 @@ mod tests {
         assert!(linear_sum_assignment(cost.view(), true, &mut Workspace::new()).is_err());
     }
 
+    proptest::proptest! {
+        /// Any shape up to 6x6, integer costs in a small range (many ties) or reals: the total
+        /// equals the brute-force optimum and the assignment is one-to-one.
+        #[test]
+        fn matches_brute_force_on_any_small_matrix(
+            nr in 1_usize..=6,
+            nc in 1_usize..=6,
+            ints in proptest::bool::ANY,
+            seed in proptest::num::u64::ANY,
+        ) {
+            let mut s = seed | 1;
+            let cost = Array2::from_shape_fn((nr, nc), |_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                let x = (s >> 11) as f64 / (1_u64 << 53) as f64;
+                if ints { (x * 4.0).floor() } else { x * 100.0 - 50.0 }
+            });
+            let a = linear_sum_assignment(cost.view(), false, &mut Workspace::new()).unwrap();
+            let mut cols = a.cols.clone();
+            cols.sort_unstable();
+            cols.dedup();
+            proptest::prop_assert_eq!(cols.len(), nr.min(nc));
+            proptest::prop_assert!((total(&cost, &a) - brute_force(&cost)).abs() < 1e-9);
+        }
+    }
+
     #[test]
     fn empty_matrix_has_empty_answer() {
         let cost = Array2::<f64>::zeros((0, 4));
