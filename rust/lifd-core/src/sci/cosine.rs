@@ -1,11 +1,12 @@
 //! Per-step Hungarian-matched cosine between generated and teacher scene tokens.
 //!
-//! For each step the cosine matrix of the two token sets is one matrix product of the
-//! row-normalised tokens (faer's GEMM, in the input's own precision), unless the cheaper
-//! certificate of [`super::prefix`] settles the step first. When every row's best column is distinct that choice is already optimal (each
-//! row attains its own maximum); otherwise the exact solver of [`super::lsap`] runs on it. The
-//! matched cosines are then recomputed from the raw tokens in `f64`, so `c_t` carries no more
-//! than the matching's rounding. Steps run in parallel on rayon's pool.
+//! Each step first tries the certificate of [`super::prefix`], which settles most steps of a
+//! well-matched episode from a quarter of the dimensions. Otherwise the full cosine matrix is
+//! one matrix product of the unit tokens (faer's GEMM, in the input's own precision); when
+//! every row's best column is distinct that choice is already optimal (each row attains its own
+//! maximum), else the exact solver of [`super::lsap`] runs on it. The matched cosines are
+//! recomputed in `f64` (from the raw tokens for `f32`, from the unit tokens for `f64`), so
+//! `c_t` carries no more than the matching's rounding. Steps run in parallel on rayon's pool.
 //!
 //! Our reading where the paper is silent: with `M_gen != M_teacher` the smaller side is matched
 //! into the larger and `c_t` is the mean over the `min(M_gen, M_teacher)` matched pairs.

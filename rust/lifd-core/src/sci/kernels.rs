@@ -3,7 +3,7 @@
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
-use ndarray::{Array2, ArrayView1, ArrayView2, ArrayViewMut2, LinalgScalar};
+use ndarray::{Array2, ArrayView1, ArrayView2, LinalgScalar};
 
 use crate::{Error, Result};
 
@@ -33,24 +33,28 @@ macro_rules! impl_float {
             }
 
             fn gemm_nt(a: ArrayView2<'_, Self>, b: ArrayView2<'_, Self>, out: &mut Array2<Self>) {
-                gemm_nt_views(a, b, out.view_mut());
+                gemm_nt_views(a, b, out);
             }
         }
     };
 }
 
-fn gemm_nt_views<T>(a: ArrayView2<'_, T>, b: ArrayView2<'_, T>, mut out: ArrayViewMut2<'_, T>)
+fn gemm_nt_views<T>(a: ArrayView2<'_, T>, b: ArrayView2<'_, T>, out: &mut Array2<T>)
 where
     T: faer::traits::ComplexField + LinalgScalar,
 {
     let ((m, k), (n, _)) = (a.dim(), b.dim());
-    // The SCI's scratch matrices are owned and row-major, so these slices always exist.
-    let (Some(a), Some(b), Some(out)) = (a.as_slice(), b.as_slice(), out.as_slice_mut()) else {
-        unreachable!("gemm_nt is only called on owned row-major scratch matrices");
+    if out.dim() != (m, n) || !out.is_standard_layout() {
+        *out = Array2::zeros((m, n));
+    }
+    // The SCI passes owned row-major scratch, so these borrow; anything else is copied once.
+    let (a, b) = (a.as_standard_layout(), b.as_standard_layout());
+    let (Some(a), Some(b), Some(dst)) = (a.as_slice(), b.as_slice(), out.as_slice_mut()) else {
+        return; // unreachable: standard-layout arrays always have a slice
     };
     let fa = MatRef::from_row_major_slice(a, m, k);
     let fb = MatRef::from_row_major_slice(b, n, k);
-    let fc = MatMut::from_row_major_slice_mut(out, m, n);
+    let fc = MatMut::from_row_major_slice_mut(dst, m, n);
     matmul(fc, Accum::Replace, fa, fb.transpose(), T::one(), Par::Seq);
 }
 

@@ -1,14 +1,16 @@
 //! An exact certificate that settles a step from a quarter of the token dimensions.
 //!
-//! Split each unit token into the `k` dimensions that carry the most energy in this step (the
-//! "prefix") and the rest. For rows `i` and columns `j`, Cauchy–Schwarz on the rest bounds the
-//! full cosine: `cos(i, j) <= p_ij + r_i r_j`, where `p_ij` is the prefix dot product and `r_i`,
-//! `r_j` are the norms of the rest. Let `j*` be row `i`'s best prefix column and `e*` its exact
-//! cosine. If every other column has `p_ij + r_i r_j + margin < e*`, then `j*` is row `i`'s
-//! unique best column; if that holds for every row and the `j*` are distinct, the row-wise
-//! argmax assignment is optimal, exactly as the full-matrix shortcut would find, at about a
-//! quarter of its matrix product. `margin` covers the rounding of the prefix GEMM (`4(k+2)u`)
-//! and of the rest norms.
+//! Split each unit token into the blocks of [`BLOCK`] adjacent dimensions that carry the most
+//! energy in this step (the "prefix", about `d/4` dimensions) and the rest. For rows `i` and
+//! columns `j`, Cauchy–Schwarz on the rest bounds the full cosine: `cos(i, j) <= p_ij + r_i r_j`,
+//! where `p_ij` is the prefix dot product and `r_i`, `r_j` are the norms of the rest. Let `j*`
+//! be row `i`'s best prefix column and `e*` its exact cosine. If every other column has
+//! `p_ij + r_i r_j + margin < e*`, then `j*` is row `i`'s unique best column; if that holds for
+//! every row and the `j*` are distinct, the row-wise argmax assignment is optimal, exactly as
+//! the full-matrix shortcut would find, at a quarter of its matrix product and without ever
+//! writing unit copies of the tokens (the prefix is gathered from the raw tokens in place and
+//! scaled on the way). `margin` covers the rounding of the prefix GEMM (`4(k+2)u`) and of the
+//! rest norms.
 //!
 //! Teacher tokens that are a noisy permutation of the generated ones (a good model) pass almost
 //! always; unrelated tokens fail at the first row, which costs little, and a thread that saw a
