@@ -13,19 +13,29 @@ standard exceptions keeps working. The native core (``lifd._core``) raises these
     │   ├── ZeroNormError                   a token with zero norm (cosine undefined)
     │   └── ConfigError                     an unknown, mistyped or out-of-range config field
     ├── InvalidDtypeError (TypeError)       an array of the wrong dtype
-    └── InfeasibleAssignmentError (ValueError)  no finite-cost assignment exists
+    ├── InfeasibleAssignmentError (ValueError)  no finite-cost assignment exists
+    └── StoreError                          the episode store
+        ├── StoreIOError (OSError)          a store file cannot be read or written
+        ├── CorruptDataError                stored bytes fail their checksum
+        ├── StoreStateError                 a call that does not fit the store's state
+        └── SchemaMismatchError (ValueError)  a store opened with another schema
 """
 
 from __future__ import annotations
 
 __all__ = [
     "ConfigError",
+    "CorruptDataError",
     "InfeasibleAssignmentError",
     "InvalidDtypeError",
     "InvalidInputError",
     "LifdError",
     "NonFiniteError",
+    "SchemaMismatchError",
     "ShapeError",
+    "StoreError",
+    "StoreIOError",
+    "StoreStateError",
     "ZeroNormError",
 ]
 
@@ -60,3 +70,23 @@ class InvalidDtypeError(LifdError, TypeError):
 
 class InfeasibleAssignmentError(LifdError, ValueError):
     """A cost matrix admits no assignment of finite total cost."""
+
+
+class StoreError(LifdError):
+    """A failure of the episode store."""
+
+
+class StoreIOError(StoreError, OSError):
+    """A file of the episode store cannot be read or written."""
+
+
+class CorruptDataError(StoreError):
+    """Stored bytes do not match their checksum; the message names the episode and field."""
+
+
+class StoreStateError(StoreError):
+    """A call that does not fit the store's state (append outside an episode, second writer)."""
+
+
+class SchemaMismatchError(StoreError, ValueError):
+    """A store opened with a schema other than the one it was created with."""

@@ -34,6 +34,30 @@ pub enum Error {
     /// A scalar argument outside its valid range or a set of arguments that do not fit together.
     #[error("{0}")]
     InvalidArgument(String),
+    /// A file of an episode store could not be read or written.
+    #[error("{path}: {message}")]
+    Io {
+        /// The file or directory.
+        path: String,
+        /// What the operating system said, and what was being done.
+        message: String,
+    },
+    /// Stored bytes do not match their checksum.
+    #[error("episode {episode}, field {field:?}: {detail}")]
+    Corrupt {
+        /// The affected episode.
+        episode: u64,
+        /// The affected field.
+        field: String,
+        /// What was found.
+        detail: String,
+    },
+    /// A call that does not fit the store's state (append outside an episode, a second writer).
+    #[error("{0}")]
+    State(String),
+    /// A store opened with a schema other than the one it was created with.
+    #[error("{0}")]
+    SchemaMismatch(String),
     /// The cost matrix admits no assignment of finite total cost.
     #[error("cost matrix is infeasible: no assignment avoids the +inf entries")]
     Infeasible,

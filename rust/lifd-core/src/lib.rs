@@ -6,6 +6,7 @@
 //! ([`sci::index`]). Every fallible function returns [`Result`]; nothing here panics on input.
 //! The `PyO3` binding crate (`lifd-py`) is a thin layer over this API.
 
+pub mod buffer;
 pub mod error;
 pub mod sci;
 

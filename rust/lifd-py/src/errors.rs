@@ -12,6 +12,10 @@ import_exception!(lifd.errors, ZeroNormError);
 import_exception!(lifd.errors, InvalidInputError);
 import_exception!(lifd.errors, InvalidDtypeError);
 import_exception!(lifd.errors, InfeasibleAssignmentError);
+import_exception!(lifd.errors, StoreIOError);
+import_exception!(lifd.errors, CorruptDataError);
+import_exception!(lifd.errors, StoreStateError);
+import_exception!(lifd.errors, SchemaMismatchError);
 
 /// Newtype over the core error: the orphan rule forbids `From<lifd_core::Error> for PyErr` here.
 pub struct PyLifdError(pub lifd_core::Error);
@@ -32,6 +36,10 @@ impl From<PyLifdError> for PyErr {
             E::ZeroNorm { .. } => ZeroNormError::new_err(msg),
             E::InvalidArgument(_) => InvalidInputError::new_err(msg),
             E::Infeasible => InfeasibleAssignmentError::new_err(msg),
+            E::Io { .. } => StoreIOError::new_err(msg),
+            E::Corrupt { .. } => CorruptDataError::new_err(msg),
+            E::State(_) => StoreStateError::new_err(msg),
+            E::SchemaMismatch(_) => SchemaMismatchError::new_err(msg),
         }
     }
 }

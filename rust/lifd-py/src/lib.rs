@@ -5,6 +5,7 @@
 // terms, not rustdoc's.
 #![allow(clippy::doc_markdown)]
 
+mod buffer;
 mod errors;
 mod sci;
 
@@ -15,5 +16,6 @@ use pyo3::prelude::*;
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     sci::register(m)?;
+    buffer::register(m)?;
     Ok(())
 }

@@ -1,0 +1,528 @@
+"""Side-by-side benchmark of random window sampling from an episode store, in one run.
+
+Measures, for recurrent (BPTT) training, windows per second for ``(B, T)`` windows (default
+B=64, T=16) of ``rgb`` uint8 (224, 224, 3) + ``proprio`` float32 (8,) + ``action`` float32 (7,)
+drawn uniformly over valid start steps (a window lies fully inside one episode) from a store of
+200 episodes x 150 steps (4.2 GiB), and append throughput in steps per second. Backends:
+
+- ``h5py``: robomimic-style reads from a robomimic/LIBERO-layout HDF5 file
+  (``data/demo_{i}/obs/rgb``, ``data/demo_{i}/obs/proprio``, ``data/demo_{i}/actions``), one
+  ``dataset[start:start + T]`` slice per window and field, stacked into the batch. The file is
+  written the way robomimic's ``dataset_states_to_obs.py`` (without ``--compress``) and LIBERO's
+  ``create_dataset.py`` write it: ``create_dataset(name, data=array)`` with no chunking and no
+  compression, i.e. the contiguous layout (``--h5-layout`` picks h5py auto-chunking or gzip).
+  Its append throughput is the episode-by-episode write of that file.
+- ``numpy``: every field of every episode concatenated into one in-RAM array, windows gathered
+  with one fancy index per field: the practical limit.
+- ``lifd``: ``lifd.data.EpisodeStore`` on disk (append with begin/extend/end per episode, read
+  with ``gather_windows``), when the package provides it; skipped with a note otherwise.
+
+Every backend gathers the same (episode, start) indices in a repetition, and every backend's
+arrays are checked bit-identical to the numpy gather once before timing. The HDF5 file and the
+store are read right after being written, so their pages are in the page cache unless
+``--drop-cache`` (root only) drops it before each on-disk timing.
+
+Run ``python benches/python/bench_buffer.py`` (full size: about 4.2 GiB in RAM and 2 x 4.2 GiB
+on disk under ``--dir``) or ``python benches/python/bench_buffer.py --small`` (20 x 50, a few
+seconds); ``--help`` lists the options.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import platform
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import h5py
+import numpy as np
+from numpy.typing import NDArray
+
+I64 = NDArray[np.int64]
+Batch = dict[str, np.ndarray]
+
+IMAGE = (224, 224, 3)
+# name, numpy dtype, lifd dtype, per-step shape, HDF5 path inside data/demo_{i}/
+FIELDS: list[tuple[str, type[np.generic], str, tuple[int, ...], str]] = [
+    ("rgb", np.uint8, "u8", IMAGE, "obs/rgb"),
+    ("proprio", np.float32, "f32", (8,), "obs/proprio"),
+    ("action", np.float32, "f32", (7,), "actions"),
+]
+NAMES = [f[0] for f in FIELDS]
+
+
+# --------------------------------------------------------------------------------------------
+# synthetic data
+
+
+@dataclass
+class Data:
+    """All episodes, one preallocated array per field; episode ``i`` is rows ``offsets[i]:``."""
+
+    arrays: dict[str, np.ndarray]
+    lengths: I64
+    offsets: I64
+
+    @property
+    def steps(self) -> int:
+        return int(self.offsets[-1])
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in self.arrays.values())
+
+    def episode(self, i: int) -> Batch:
+        """Views (no copy) of episode ``i``'s rows."""
+        lo, hi = int(self.offsets[i]), int(self.offsets[i + 1])
+        return {k: a[lo:hi] for k, a in self.arrays.items()}
+
+
+def generate(episodes: int, steps: int, seed: int) -> Data:
+    """Deterministic episodes, written episode by episode into preallocated arrays.
+
+    Frames are a cheap gradient pattern shifted per step and episode plus uniform noise in
+    [0, 32), so the full-size set never needs more than one extra episode of temporaries.
+    """
+    lengths = np.full(episodes, steps, dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    n = int(offsets[-1])
+    arrays = {name: np.empty((n, *shape), dtype=dt) for name, dt, _, shape, _ in FIELDS}
+    yy, xx = np.mgrid[0 : IMAGE[0], 0 : IMAGE[1]]
+    base = np.stack([xx, yy, (xx + yy) // 2], axis=-1).astype(np.uint8)
+    data = Data(arrays, lengths, offsets)
+    for i in range(episodes):
+        rng = np.random.default_rng([seed, i])
+        ep = data.episode(i)
+        length = int(lengths[i])
+        shift = ((np.arange(length) * 3 + i * 17) % 256).astype(np.uint8)
+        np.add(base[None], shift[:, None, None, None], out=ep["rgb"])
+        ep["rgb"] += rng.integers(0, 32, size=ep["rgb"].shape, dtype=np.uint8)
+        ep["proprio"][:] = np.cumsum(0.01 * rng.standard_normal((length, 8)), axis=0)
+        ep["action"][:] = rng.uniform(-1.0, 1.0, (length, 7))
+    return data
+
+
+def draw_windows(
+    lengths: I64, batch: int, window: int, rng: np.random.Generator
+) -> tuple[I64, I64]:
+    """``batch`` (episode, start) pairs, uniform over every start whose window fits its episode."""
+    valid = np.maximum(lengths - window + 1, 0)
+    cum = np.cumsum(valid)
+    if cum[-1] == 0:
+        raise SystemExit(f"no episode holds a window of {window} steps")
+    g = rng.integers(0, cum[-1], size=batch)
+    episodes = np.searchsorted(cum, g, side="right").astype(np.int64)
+    starts = (g - (cum[episodes] - valid[episodes])).astype(np.int64)
+    return episodes, starts
+
+
+# --------------------------------------------------------------------------------------------
+# backends
+
+
+class Backend:
+    """One way to store episodes and gather windows from them."""
+
+    name = "?"
+    on_disk = False
+
+    def __init__(self) -> None:
+        self.lengths: I64 = np.zeros(0, dtype=np.int64)
+        self.append_steps_s: float | None = None  # steps/s until the writer is closed
+        self.append_fsync_steps_s: float | None = None  # the same, including an fsync of it all
+        self.note = ""
+
+    def setup(self, directory: Path, data: Data) -> None:
+        raise NotImplementedError
+
+    def gather(self, episodes: I64, starts: I64, window: int) -> Batch:
+        """Arrays ``(B, T, ...)`` per field for the given windows."""
+        raise NotImplementedError
+
+    def sample(self, batch: int, window: int, rng: np.random.Generator) -> Batch:
+        return self.gather(*draw_windows(self.lengths, batch, window, rng), window)
+
+    def close(self) -> None:
+        pass
+
+
+class NumpyBackend(Backend):
+    name = "numpy"
+
+    def setup(self, directory: Path, data: Data) -> None:
+        del directory
+        self.arrays, self.offsets, self.lengths = data.arrays, data.offsets, data.lengths
+        self.note = "in RAM, concatenated; append n/a"
+
+    def gather(self, episodes: I64, starts: I64, window: int) -> Batch:
+        rows = (self.offsets[episodes] + starts)[:, None] + np.arange(window)
+        return {k: a[rows] for k, a in self.arrays.items()}
+
+
+class H5pyBackend(Backend):
+    name = "h5py"
+    on_disk = True
+    LAYOUTS: ClassVar[dict[str, dict[str, Any]]] = {
+        "contiguous": {},
+        "chunked": {"chunks": True},
+        "gzip": {"compression": "gzip"},
+    }
+
+    def __init__(self, layout: str) -> None:
+        super().__init__()
+        self.layout = layout
+
+    def setup(self, directory: Path, data: Data) -> None:
+        self.lengths = data.lengths
+        path = directory / "demos.hdf5"
+        kwargs = self.LAYOUTS[self.layout]
+        start = time.perf_counter()
+        with h5py.File(path, "w") as f:
+            grp = f.create_group("data")
+            for i in range(len(data.lengths)):
+                ep = data.episode(i)
+                demo = grp.create_group(f"demo_{i}")
+                for name, _, _, _, h5name in FIELDS:
+                    demo.create_dataset(h5name, data=ep[name], **kwargs)
+                demo.attrs["num_samples"] = int(data.lengths[i])
+            grp.attrs["total"] = data.steps
+        written = time.perf_counter()
+        fsync_tree(path)
+        synced = time.perf_counter()
+        self.append_steps_s = data.steps / (written - start)
+        self.append_fsync_steps_s = data.steps / (synced - start)
+        self.file = h5py.File(path, "r")
+        # Dataset handles looked up once (robomimic looks the path up per read: a few us more).
+        self.datasets = [
+            [self.file[f"data/demo_{i}/{h5name}"] for _, _, _, _, h5name in FIELDS]
+            for i in range(len(data.lengths))
+        ]
+        layout = self.datasets[0][0].id.get_create_plist().get_layout()
+        kind = {h5py.h5d.CONTIGUOUS: "contiguous", h5py.h5d.CHUNKED: "chunked"}.get(layout, "?")
+        chunks = self.datasets[0][0].chunks
+        self.note = f"{kind} layout" + (f", rgb chunks {chunks}" if chunks else "")
+        if self.layout == "gzip":
+            self.note += ", gzip"
+
+    def gather(self, episodes: I64, starts: I64, window: int) -> Batch:
+        b = len(episodes)
+        out = {name: np.empty((b, window, *shape), dtype=dt) for name, dt, _, shape, _ in FIELDS}
+        for j, (e, s) in enumerate(zip(episodes.tolist(), starts.tolist(), strict=True)):
+            for (name, *_), ds in zip(FIELDS, self.datasets[e], strict=True):
+                out[name][j] = ds[s : s + window]
+        return out
+
+    def close(self) -> None:
+        if hasattr(self, "file"):
+            self.file.close()
+
+
+class LifdBackend(Backend):
+    name = "lifd"
+    on_disk = True
+
+    def __init__(self, module: Any) -> None:
+        super().__init__()
+        self.module = module
+
+    def setup(self, directory: Path, data: Data) -> None:
+        self.lengths = data.lengths
+        store_cls, field_cls = self.module.EpisodeStore, self.module.Field
+        path = str(directory / "lifd_store")
+        schema = [field_cls(name, dt, shape) for name, _, dt, shape, _ in FIELDS]
+        start = time.perf_counter()
+        store = store_cls.create(path, schema)
+        for i in range(len(data.lengths)):
+            store.begin_episode({"task": "bench", "seed": i})
+            store.extend(data.episode(i))
+            store.end_episode()
+        close = getattr(store, "close", None)
+        if callable(close):
+            close()
+        del store
+        written = time.perf_counter()
+        fsync_tree(Path(path))
+        synced = time.perf_counter()
+        self.append_steps_s = data.steps / (written - start)
+        self.append_fsync_steps_s = data.steps / (synced - start)
+        self.reader = store_cls.open(path)
+        self.note = "lifd.data.EpisodeStore, on disk"
+
+    def gather(self, episodes: I64, starts: I64, window: int) -> Batch:
+        w = self.reader.gather_windows(episodes, starts, window, NAMES)
+        return {k: w[k] for k in NAMES}
+
+    def close(self) -> None:
+        close = getattr(getattr(self, "reader", None), "close", None)
+        if callable(close):
+            close()
+
+
+def lifd_backend() -> tuple[Backend | None, str]:
+    """Ours, when ``lifd.data`` has ``EpisodeStore`` and ``Field``; else a note saying why not."""
+    try:
+        import lifd.data as ld
+    except Exception as e:  # not built yet, or half written: skip, do not fail the baselines
+        return None, f"lifd skipped: import lifd.data failed ({type(e).__name__}: {e})"
+    missing = [a for a in ("EpisodeStore", "Field") if not hasattr(ld, a)]
+    if not missing:
+        missing = [
+            f"EpisodeStore.{a}" for a in ("create", "open") if not hasattr(ld.EpisodeStore, a)
+        ]
+    if missing:
+        return None, f"lifd skipped: lifd.data lacks {', '.join(missing)}"
+    return LifdBackend(ld), ""
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+
+
+def fsync_tree(path: Path) -> None:
+    """fsync a file, or every file under a directory and the directories themselves."""
+    paths = [path] if path.is_file() else [path, *sorted(path.rglob("*"))]
+    for p in paths:
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def drop_caches() -> str:
+    if os.geteuid() != 0:
+        return "not root: page cache left as is"
+    os.sync()
+    try:
+        with open("/proc/sys/vm/drop_caches", "w") as f:
+            f.write("3\n")
+    except OSError as e:
+        return f"could not drop the page cache ({e})"
+    return "dropped"
+
+
+def machine() -> str:
+    cpu = platform.processor() or "unknown cpu"
+    with contextlib.suppress(OSError), open("/proc/cpuinfo") as f:
+        for line in f:
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    mem = ""
+    with contextlib.suppress(OSError, ValueError), open("/proc/meminfo") as f:
+        for line in f:
+            if line.startswith("MemTotal:"):
+                mem = f", {int(line.split()[1]) / 2**20:.1f} GiB RAM"
+                break
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return (
+        f"machine: {cpu}, {os.cpu_count()} logical cores ({usable} usable){mem}, "
+        f"{platform.system()} {platform.release()} {platform.machine()}"
+    )
+
+
+def versions() -> str:
+    parts = [
+        f"python {platform.python_version()}",
+        f"numpy {np.__version__}",
+        f"h5py {h5py.__version__}",
+        f"HDF5 {h5py.version.hdf5_version}",
+    ]
+    try:
+        import lifd
+
+        parts.append(f"lifd {getattr(lifd, '__version__', '?')}")
+    except Exception as e:
+        parts.append(f"lifd not importable ({type(e).__name__})")
+    return ", ".join(parts)
+
+
+def check(ok: bool, message: str) -> None:
+    if not ok:
+        raise AssertionError(message)
+
+
+def verify(backends: list[Backend], data: Data, window: int, batch: int, seed: int) -> None:
+    """Every backend returns, bit for bit, the windows sliced straight from the source arrays.
+
+    Fails loudly (also under ``python -O``), so the timings never compare different work.
+    """
+    episodes, starts = draw_windows(data.lengths, batch, window, np.random.default_rng([seed, 99]))
+    check(bool(np.all(starts >= 0)), "a window starts before its episode")
+    check(bool(np.all(starts + window <= data.lengths[episodes])), "a window ends past its episode")
+    ep_list, st_list = episodes.tolist(), starts.tolist()
+    expected = {
+        name: np.stack(
+            [data.episode(e)[name][s : s + window] for e, s in zip(ep_list, st_list, strict=True)]
+        )
+        for name in NAMES
+    }
+    for b in backends:
+        got = b.gather(episodes, starts, window)
+        check(sorted(got) == sorted(NAMES), f"{b.name}: fields {sorted(got)}")
+        for name in NAMES:
+            g, x = np.asarray(got[name]), expected[name]
+            check(g.shape == x.shape, f"{b.name}.{name}: shape {g.shape} != {x.shape}")
+            check(g.dtype == x.dtype, f"{b.name}.{name}: dtype {g.dtype} != {x.dtype}")
+            check(np.array_equal(g, x), f"{b.name}.{name}: values differ from the source")
+
+
+def fmt(x: float | None, spec: str = ",.0f") -> str:
+    return "n/a" if x is None else format(x, spec)
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--steps", type=int, default=150, help="steps per episode")
+    parser.add_argument("--batch", type=int, default=64, help="B, windows per batch")
+    parser.add_argument("--window", type=int, default=16, help="T, steps per window")
+    parser.add_argument("--repeat", type=int, default=3, help="best of this many repetitions")
+    parser.add_argument("--batches", type=int, default=20, help="batches per repetition")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--dir",
+        type=Path,
+        default=None,
+        help="where the HDF5 file and the store go (in a fresh subdirectory removed at the end); "
+        "default: the system temp directory",
+    )
+    parser.add_argument("--keep", action="store_true", help="keep the files written under --dir")
+    parser.add_argument(
+        "--small", action="store_true", help="20 episodes x 50 steps, a quick smoke run"
+    )
+    parser.add_argument(
+        "--h5-layout",
+        choices=sorted(H5pyBackend.LAYOUTS),
+        default="contiguous",
+        help="contiguous: robomimic/LIBERO default; chunked: h5py auto chunks; gzip: "
+        "robomimic --compress",
+    )
+    parser.add_argument(
+        "--drop-cache",
+        action="store_true",
+        help="as root: sync and drop the page cache before every on-disk timing (no-op otherwise)",
+    )
+    args = parser.parse_args()
+    if args.small:
+        args.episodes, args.steps = 20, 50
+
+    print(machine())
+    print(versions())
+
+    ours, skip_note = lifd_backend()
+    backends: list[Backend] = [H5pyBackend(args.h5_layout), NumpyBackend()]
+    if ours is not None:
+        backends.append(ours)
+
+    parent = args.dir
+    if parent is not None:
+        parent.mkdir(parents=True, exist_ok=True)
+    workdir = Path(tempfile.mkdtemp(prefix="bench_buffer-", dir=parent))
+    try:
+        start = time.perf_counter()
+        data = generate(args.episodes, args.steps, args.seed)
+        t_gen = time.perf_counter() - start
+        window_bytes = args.window * sum(
+            int(np.prod(shape)) * np.dtype(dt).itemsize for _, dt, _, shape, _ in FIELDS
+        )
+        print(
+            f"data: {args.episodes} episodes x {args.steps} steps = {data.steps:,} steps, "
+            f"{data.nbytes / 2**30:.2f} GiB (rgb u8 {IMAGE}, proprio f32 (8,), action f32 (7,)); "
+            f"generated in {t_gen:.1f} s"
+        )
+        usage = shutil.disk_usage(workdir)
+        print(f"files: {workdir} ({usage.free / 2**30:.0f} GiB free there)")
+        print(
+            f"windows: B={args.batch} x T={args.window} ({window_bytes * args.batch / 2**20:.1f} "
+            f"MiB per batch), uniform over valid starts, {args.batches} batches per repetition, "
+            f"best of {args.repeat}"
+        )
+        if skip_note:
+            print(skip_note)
+
+        ready: list[Backend] = []
+        for b in backends:
+            try:
+                b.setup(workdir, data)
+            except Exception as e:
+                if b is not ours:
+                    raise
+                print(f"lifd skipped: setup failed ({type(e).__name__}: {e})")
+                b.close()
+                continue
+            ready.append(b)
+
+        verify(ready, data, args.window, args.batch, args.seed)
+        print(f"checked: {', '.join(b.name for b in ready)} return identical windows")
+
+        if args.drop_cache:
+            print(f"page cache: --drop-cache: {drop_caches()} before every on-disk timing")
+        else:
+            print(
+                "page cache: WARM - the HDF5 file and the store were just written and are read "
+                "from the page cache (pass --drop-cache as root for cold reads)"
+            )
+
+        best = {b.name: float("inf") for b in ready}
+        for rep in range(args.repeat):
+            rng = np.random.default_rng([args.seed, 1000 + rep])
+            batches = [
+                draw_windows(data.lengths, args.batch, args.window, rng)
+                for _ in range(args.batches)
+            ]
+            k = rep % len(ready)  # rotate the order, so no backend always runs first
+            for b in ready[k:] + ready[:k]:
+                if args.drop_cache and b.on_disk:
+                    drop_caches()
+                start = time.perf_counter()
+                for episodes, starts in batches:
+                    out = b.gather(episodes, starts, args.window)
+                    del out
+                best[b.name] = min(best[b.name], time.perf_counter() - start)
+
+        n_windows = args.batches * args.batch
+        rate = {name: n_windows / t for name, t in best.items()}
+        header = (
+            f"{'backend':<8}{'append steps/s':>16}{'+fsync':>10}{'MiB/s':>8}"
+            f"{'windows/s':>11}{'GiB/s':>8}{'vs h5py':>9}{'vs numpy':>10}  notes"
+        )
+        print()
+        print(header)
+        print("-" * len(header))
+        step_bytes = data.nbytes / data.steps
+        for b in ready:
+            r = rate[b.name]
+            mib = None if b.append_steps_s is None else b.append_steps_s * step_bytes / 2**20
+            print(
+                f"{b.name:<8}{fmt(b.append_steps_s):>16}{fmt(b.append_fsync_steps_s):>10}"
+                f"{fmt(mib):>8}{r:>11,.0f}{r * window_bytes / 2**30:>8.2f}"
+                f"{r / rate['h5py']:>8.2f}x{r / rate['numpy']:>9.2f}x  {b.note}"
+            )
+        print(
+            "\nappend: steps/s from create to the writer closed (page cache), '+fsync' until all "
+            "its files are fsynced; windows/s: best repetition"
+        )
+        for b in ready:
+            b.close()
+    finally:
+        if args.keep and args.dir is not None:
+            print(f"kept {workdir}")
+        else:
+            shutil.rmtree(workdir, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

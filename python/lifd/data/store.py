@@ -1,0 +1,444 @@
+"""The episode store: typed per-step fields on disk, crash-safe, with window sampling.
+
+A store is a directory written by one process and read by any number (DataLoader workers read a
+store that is still being written). An episode becomes visible when :meth:`EpisodeStore.end_episode`
+returns; a writer killed at any moment loses at most the episode it had open. The storage and
+sampling run in Rust (``lifd._core.EpisodeStore``); this module checks names, dtypes and shapes
+and hands out numpy arrays (memory-mapped, without copies, for whole episodes).
+
+Example::
+
+    fields = [Field("rgb", "u8", (224, 224, 3)), Field("action", "f32", (7,))]
+    with EpisodeStore.create("runs/demos", fields) as store:
+        store.begin_episode({"task": "OM", "seed": 0})
+        store.extend({"rgb": rgb, "action": actions})  # (T, 224, 224, 3), (T, 7)
+        store.end_episode()
+    windows = EpisodeStore.open("runs/demos").sample_windows(batch=64, length=16, seed=0)
+"""
+
+from __future__ import annotations
+
+import json
+import operator
+import os
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from lifd import _core
+from lifd.errors import InvalidDtypeError, InvalidInputError, SchemaMismatchError, ShapeError
+
+__all__ = ["DTypeName", "Episode", "EpisodeStore", "Field", "Windows"]
+
+DTypeName = Literal["u8", "i32", "i64", "f16", "f32", "f64", "bool"]
+
+_NUMPY: dict[str, np.dtype[Any]] = {
+    "u8": np.dtype(np.uint8),
+    "i32": np.dtype("<i4"),
+    "i64": np.dtype("<i8"),
+    "f16": np.dtype("<f2"),
+    "f32": np.dtype("<f4"),
+    "f64": np.dtype("<f8"),
+    "bool": np.dtype(np.bool_),
+}
+
+
+@dataclass(frozen=True)
+class Field:
+    """One per-step field of a store.
+
+    Attributes:
+        name: ``[A-Za-z0-9_]+``, at most 64 characters.
+        dtype: element type: u8, i32, i64, f16, f32, f64 or bool.
+        shape: per-step shape, e.g. ``(224, 224, 3)``; ``()`` for a scalar.
+        allow_nan: accept NaN in a float field (rejected by default).
+    """
+
+    name: str
+    dtype: DTypeName
+    shape: tuple[int, ...] = ()
+    allow_nan: bool = False
+
+    def __post_init__(self) -> None:
+        """Checks the dtype name and the shape."""
+        if self.dtype not in _NUMPY:
+            raise InvalidInputError(
+                f"field {self.name!r}: unknown dtype {self.dtype!r}; use one of {list(_NUMPY)}"
+            )
+        shape: tuple[object, ...] = tuple(self.shape)
+        if not all(isinstance(s, int | np.integer) and s > 0 for s in shape):
+            raise ShapeError(f"field {self.name!r}: shape must be positive ints, got {shape}")
+        object.__setattr__(self, "shape", tuple(operator.index(s) for s in self.shape))
+
+    @property
+    def numpy_dtype(self) -> np.dtype[Any]:
+        """The little-endian numpy dtype of the field."""
+        return _NUMPY[self.dtype]
+
+
+@dataclass(frozen=True)
+class Windows:
+    """A batch of windows.
+
+    Attributes:
+        data: field name -> (B, T, *shape) array.
+        valid: (B, T) bool, false on padded steps (before an episode's start or past its end).
+        episode: (B,) int64 episode of each window.
+        start: (B,) int64 first step of each window (negative when padded).
+    """
+
+    data: dict[str, NDArray[Any]]
+    valid: NDArray[np.bool_]
+    episode: NDArray[np.int64]
+    start: NDArray[np.int64]
+
+
+class Episode(Mapping[str, NDArray[Any]]):
+    """One committed episode: a read-only mapping from field name to a (T, *shape) array.
+
+    The arrays are memory-mapped from the store's segment files: nothing is copied until used.
+    """
+
+    def __init__(self, store: EpisodeStore, index: int) -> None:
+        """Use :meth:`EpisodeStore.episode`."""
+        self._store = store
+        self.index = index
+        self.length = int(store.lengths[index])
+
+    def __getitem__(self, name: str) -> NDArray[Any]:
+        """(T, *shape) array of field ``name``."""
+        return self._store._field_array(self.index, name)
+
+    def __iter__(self) -> Iterator[str]:
+        """Field names in schema order."""
+        return (f.name for f in self._store.fields)
+
+    def __len__(self) -> int:
+        """Number of fields."""
+        return len(self._store.fields)
+
+    @property
+    def meta(self) -> dict[str, Any]:
+        """The episode's metadata."""
+        return self._store.meta(self.index)
+
+
+class EpisodeStore:
+    """An on-disk store of episodes; build one with :meth:`create` or :meth:`open`."""
+
+    def __init__(self, core: _core.EpisodeStore) -> None:
+        """Wraps a native store; use :meth:`create` or :meth:`open`."""
+        self._core = core
+        schema = json.loads(core.schema_json())
+        self.fields: tuple[Field, ...] = tuple(
+            Field(f["name"], f["dtype"], tuple(f["shape"]), bool(f.get("allow_nan", False)))
+            for f in schema["fields"]
+        )
+        self._index = {f.name: i for i, f in enumerate(self.fields)}
+
+    # --- opening -------------------------------------------------------------------------
+
+    @classmethod
+    def create(cls, path: str | os.PathLike[str], fields: Sequence[Field]) -> EpisodeStore:
+        """Creates a store at ``path`` (absent or an empty directory), open for writing.
+
+        Args:
+            path: the store's directory.
+            fields: the per-step fields, fixed for the store's life.
+
+        Returns:
+            The writable store.
+
+        Raises:
+            InvalidInputError: a bad schema (no fields, duplicate or invalid names).
+            StoreStateError: ``path`` is a non-empty directory.
+        """
+        if not fields:
+            raise InvalidInputError("a store needs at least one field")
+        schema = {
+            "version": 1,
+            "fields": [
+                {"name": f.name, "dtype": f.dtype, "shape": list(f.shape), "allow_nan": f.allow_nan}
+                for f in fields
+            ],
+        }
+        return cls(_core.EpisodeStore.create(os.fspath(path), json.dumps(schema)))
+
+    @classmethod
+    def open(
+        cls,
+        path: str | os.PathLike[str],
+        *,
+        writable: bool = False,
+        fields: Sequence[Field] | None = None,
+    ) -> EpisodeStore:
+        """Opens an existing store.
+
+        Args:
+            path: the store's directory.
+            writable: take the (single) writer's lock to append; an uncommitted tail left by a
+                killed writer is cut first.
+            fields: if given, the schema the caller expects; a different one raises.
+
+        Returns:
+            The store, showing the episodes committed so far (see :meth:`refresh`).
+
+        Raises:
+            StoreIOError: ``path`` is not a store.
+            StoreStateError: another process is writing (with ``writable``).
+            SchemaMismatchError: the store's fields differ from ``fields``.
+        """
+        store = cls(_core.EpisodeStore.open(os.fspath(path), writable))
+        if fields is not None and tuple(fields) != store.fields:
+            raise SchemaMismatchError(
+                f"{os.fspath(path)} has fields {list(store.fields)}, expected {list(fields)}"
+            )
+        return store
+
+    def __enter__(self) -> EpisodeStore:
+        """Context-managed use; see :meth:`__exit__`."""
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        """Drops an episode left open (committed episodes are never affected)."""
+        if self._core.in_episode():
+            self._core.abort_episode()
+
+    # --- reading -------------------------------------------------------------------------
+
+    @property
+    def path(self) -> str:
+        """The store's directory."""
+        return os.fspath(self._core.path)
+
+    def __len__(self) -> int:
+        """Number of committed episodes visible to this handle."""
+        return len(self._core)
+
+    @property
+    def lengths(self) -> NDArray[np.int64]:
+        """(E,) steps of every committed episode."""
+        return self._core.lengths()
+
+    def refresh(self) -> int:
+        """Picks up episodes committed by the writer since opening; returns the count."""
+        return self._core.refresh()
+
+    def meta(self, index: int) -> dict[str, Any]:
+        """Episode ``index``'s metadata."""
+        out: dict[str, Any] = json.loads(self._core.meta_json(self._check_index(index)))
+        return out
+
+    def episode(self, index: int) -> Episode:
+        """Episode ``index`` as a mapping of field name to (T, *shape) memory-mapped arrays."""
+        return Episode(self, self._check_index(index))
+
+    def __iter__(self) -> Iterator[Episode]:
+        """Every committed episode, in order."""
+        return (Episode(self, i) for i in range(len(self)))
+
+    def filter(self, **meta: Any) -> list[int]:  # noqa: ANN401 - metadata values are any JSON
+        """Indices of the episodes whose metadata has every given key equal to the given value."""
+        return [
+            i for i in range(len(self)) if all(self.meta(i).get(k) == v for k, v in meta.items())
+        ]
+
+    def verify(self, index: int | None = None) -> None:
+        """Recomputes checksums of one episode or of all.
+
+        Raises:
+            CorruptDataError: naming the first episode and field whose bytes changed.
+        """
+        for i in range(len(self)) if index is None else [self._check_index(index)]:
+            self._core.verify(i)
+
+    def _check_index(self, index: int) -> int:
+        n = len(self)
+        try:
+            i = operator.index(index)
+        except TypeError:
+            raise InvalidInputError(f"episode index must be an int, got {index!r}") from None
+        if not -n <= i < n:
+            raise InvalidInputError(f"episode index {i} is out of range; {n} episodes")
+        return i % n
+
+    def _field_array(self, index: int, name: str) -> NDArray[Any]:
+        f = self._field(name)
+        path, offset, nbytes = self._core.extent(index, self._index[name])
+        steps = int(self.lengths[index])
+        assert nbytes == steps * f.numpy_dtype.itemsize * int(np.prod(f.shape, dtype=np.int64))
+        return np.memmap(
+            path, dtype=f.numpy_dtype, mode="r", offset=offset, shape=(steps, *f.shape)
+        )
+
+    def _field(self, name: str) -> Field:
+        if name not in self._index:
+            raise InvalidInputError(
+                f"no field {name!r} in this store; fields: {[f.name for f in self.fields]}"
+            )
+        return self.fields[self._index[name]]
+
+    # --- sampling ------------------------------------------------------------------------
+
+    def sample_windows(
+        self,
+        batch: int,
+        length: int,
+        fields: Sequence[str] | None = None,
+        *,
+        seed: int = 0,
+        pad: bool = False,
+        per_episode: bool = False,
+    ) -> Windows:
+        """Draws ``batch`` windows of ``length`` consecutive steps, reproducibly from ``seed``.
+
+        Args:
+            batch: B.
+            length: T.
+            fields: which fields to gather (default: all).
+            seed: the same seed draws the same windows from the same episodes.
+            pad: allow windows that start before step 0 (zero-filled, ``valid`` false), so every
+                step can end a window and episodes shorter than T are usable.
+            per_episode: draw the episode uniformly first, instead of uniformly over windows.
+
+        Returns:
+            :class:`Windows` with (B, T, *shape) arrays.
+        """
+        if seed < 0:
+            raise InvalidInputError(f"seed must be >= 0, got {seed}")
+        episodes, starts = self._core.draw(batch, length, pad, per_episode, seed)
+        return self.gather_windows(episodes, starts, length, fields)
+
+    def gather_windows(
+        self,
+        episodes: ArrayLike,
+        starts: ArrayLike,
+        length: int,
+        fields: Sequence[str] | None = None,
+    ) -> Windows:
+        """Reads given windows: ``episodes[b]`` from step ``starts[b]``, ``length`` steps each.
+
+        Args:
+            episodes: (B,) episode indices.
+            starts: (B,) first steps (may be negative or run past the end: padded).
+            length: T.
+            fields: which fields to gather (default: all).
+
+        Returns:
+            :class:`Windows`.
+        """
+        eps = np.ascontiguousarray(episodes, dtype=np.int64)
+        sts = np.ascontiguousarray(starts, dtype=np.int64)
+        if eps.ndim != 1 or eps.shape != sts.shape:
+            raise ShapeError(f"episodes {eps.shape} and starts {sts.shape} must be equal (B,)")
+        if length <= 0:
+            raise InvalidInputError(f"window length must be positive, got {length}")
+        names = [f.name for f in self.fields] if fields is None else list(fields)
+        b = eps.shape[0]
+        data: dict[str, NDArray[Any]] = {}
+        valid = np.zeros((b, length), dtype=np.bool_)
+        for name in names:
+            f = self._field(name)
+            out = np.empty((b, length, *f.shape), dtype=f.numpy_dtype)
+            flags = np.empty((b, length), dtype=np.bool_)
+            self._core.gather(
+                self._index[name],
+                eps,
+                sts,
+                length,
+                out.reshape(-1).view(np.uint8),
+                flags.reshape(-1),
+            )
+            data[name] = out
+            valid = flags
+        return Windows(data=data, valid=valid, episode=eps, start=sts)
+
+    # --- writing -------------------------------------------------------------------------
+
+    def begin_episode(self, meta: Mapping[str, Any] | None = None) -> None:
+        """Starts an episode.
+
+        Args:
+            meta: JSON-serialisable episode metadata (task, instruction, seed, success, ...).
+
+        Raises:
+            StoreStateError: an episode is already open, or the store is read-only.
+            InvalidInputError: ``meta`` cannot be stored as JSON.
+        """
+        try:
+            text = json.dumps(dict(meta or {}), allow_nan=False)
+        except (TypeError, ValueError) as e:
+            raise InvalidInputError(f"episode metadata must be JSON-serialisable: {e}") from e
+        self._core.begin_episode(text)
+
+    def append(self, step: Mapping[str, ArrayLike]) -> None:
+        """Appends one step: ``step[name]`` has the field's shape and dtype."""
+        self._write(step, batched=False)
+
+    def extend(self, steps: Mapping[str, ArrayLike]) -> None:
+        """Appends several steps: ``steps[name]`` is (n, *shape) for every field."""
+        self._write(steps, batched=True)
+
+    def end_episode(self) -> int:
+        """Commits the open episode (durable when this returns); returns its index."""
+        return self._core.end_episode()
+
+    def abort_episode(self) -> None:
+        """Drops the open episode."""
+        self._core.abort_episode()
+
+    def _write(self, values: Mapping[str, ArrayLike], batched: bool) -> None:
+        names = set(values)
+        expected = {f.name for f in self.fields}
+        if names != expected:
+            missing, extra = sorted(expected - names), sorted(names - expected)
+            raise InvalidInputError(
+                f"step fields differ from the schema: missing {missing}, extra {extra}"
+            )
+        flat: list[NDArray[np.uint8]] = []
+        steps: int | None = None
+        for f in self.fields:
+            a = _as_field_array(values[f.name], f)
+            shape = a.shape[1:] if batched else a.shape
+            n = (a.shape[0] if a.ndim else 0) if batched else 1
+            if shape != f.shape or (batched and a.ndim == 0):
+                want = f"(n, {', '.join(map(str, f.shape))})" if batched else str(f.shape)
+                raise ShapeError(f"field {f.name!r} has shape {a.shape}, expected {want}")
+            if steps is not None and n != steps:
+                raise ShapeError(f"field {f.name!r} has {n} steps but an earlier field has {steps}")
+            steps = n
+            flat.append(np.ascontiguousarray(a).reshape(-1).view(np.uint8))
+        if not steps:
+            raise ShapeError("extend needs at least one step")
+        self._core.append(flat, steps)
+
+
+def _as_field_array(value: ArrayLike, field: Field) -> NDArray[Any]:
+    """``value`` as an array of the field's dtype.
+
+    Numpy arrays must already have it (no silent casts); Python numbers and lists are converted
+    when no information is lost.
+    """
+    if isinstance(value, np.ndarray):
+        if value.dtype != field.numpy_dtype:
+            raise InvalidDtypeError(
+                f"field {field.name!r} is {field.dtype} but got {value.dtype}; convert it with "
+                f".astype(np.{field.numpy_dtype.name})"
+            )
+        return value
+    src = np.asarray(value)
+    if not np.can_cast(src.dtype, field.numpy_dtype, casting="same_kind"):
+        raise InvalidDtypeError(
+            f"field {field.name!r} is {field.dtype}; values of kind {src.dtype} do not convert "
+            "without loss"
+        )
+    return src.astype(field.numpy_dtype)

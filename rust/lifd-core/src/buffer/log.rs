@@ -1,0 +1,146 @@
+//! The commit log: one framed, checksummed record per committed episode.
+//!
+//! Frame: `b"LFDR"`, payload length (`u32` LE), JSON payload, CRC-32 of the payload (`u32` LE).
+//! A record is committed once its last byte is on disk; a torn or corrupt tail (a writer killed
+//! mid-append) fails the frame checks and is treated as never written. Decoding is pure code
+//! over bytes, so it is tested without files.
+
+use serde::{Deserialize, Serialize};
+
+const MAGIC: &[u8; 4] = b"LFDR";
+const HEADER: usize = 8;
+const TRAILER: usize = 4;
+/// Larger payloads are rejected as corrupt rather than allocated.
+const MAX_PAYLOAD: usize = 64 << 20;
+
+/// Where one field of one episode lives in its segment file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Extent {
+    /// Byte offset in the field's segment file.
+    pub offset: u64,
+    /// Byte length (`steps × step_bytes`).
+    pub bytes: u64,
+    /// CRC-32 of those bytes.
+    pub crc32: u32,
+}
+
+/// One committed episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Record {
+    /// Episode number, 0-based and dense.
+    pub episode: u64,
+    /// Number of steps.
+    pub steps: u64,
+    /// One extent per schema field, in schema order.
+    pub extents: Vec<Extent>,
+    /// Episode-level metadata (task, instruction, seed, success, cameras, ...), a JSON object.
+    pub meta: serde_json::Value,
+}
+
+/// Frames a record for appending to the log.
+#[must_use]
+pub fn encode(record: &Record) -> Vec<u8> {
+    // A struct of plain fields and a JSON value always serialises.
+    let payload = serde_json::to_vec(record).unwrap_or_default();
+    let mut out = Vec::with_capacity(HEADER + payload.len() + TRAILER);
+    out.extend_from_slice(MAGIC);
+    out.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+    out.extend_from_slice(&payload);
+    out.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
+    out
+}
+
+/// Decodes every complete, intact record from the start of `bytes`.
+///
+/// Returns the records and the number of bytes they span; decoding stops at the first frame
+/// that is incomplete or fails its checks (everything after it is an uncommitted tail).
+#[must_use]
+pub fn decode_all(bytes: &[u8]) -> (Vec<Record>, usize) {
+    let mut records = Vec::new();
+    let mut at = 0;
+    while let Some((record, used)) = decode_one(&bytes[at..]) {
+        records.push(record);
+        at += used;
+    }
+    (records, at)
+}
+
+fn decode_one(bytes: &[u8]) -> Option<(Record, usize)> {
+    if bytes.len() < HEADER || &bytes[..4] != MAGIC {
+        return None;
+    }
+    let len = u32::from_le_bytes([bytes[4], bytes[5], bytes[6], bytes[7]]) as usize;
+    if len > MAX_PAYLOAD || bytes.len() < HEADER + len + TRAILER {
+        return None;
+    }
+    let payload = &bytes[HEADER..HEADER + len];
+    let t = &bytes[HEADER + len..HEADER + len + TRAILER];
+    if crc32fast::hash(payload) != u32::from_le_bytes([t[0], t[1], t[2], t[3]]) {
+        return None;
+    }
+    let record = serde_json::from_slice(payload).ok()?;
+    Some((record, HEADER + len + TRAILER))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn record(episode: u64) -> Record {
+        Record {
+            episode,
+            steps: 3,
+            extents: vec![Extent {
+                offset: 10 * episode,
+                bytes: 12,
+                crc32: 7,
+            }],
+            meta: serde_json::json!({"task": "OM", "seed": episode}),
+        }
+    }
+
+    #[test]
+    fn records_round_trip() {
+        let mut log = encode(&record(0));
+        log.extend(encode(&record(1)));
+        let (records, used) = decode_all(&log);
+        assert_eq!(records, vec![record(0), record(1)]);
+        assert_eq!(used, log.len());
+    }
+
+    #[test]
+    fn a_torn_tail_is_not_a_record() {
+        let mut log = encode(&record(0));
+        let whole = log.len();
+        let second = encode(&record(1));
+        for cut in 0..second.len() {
+            let mut torn = log.clone();
+            torn.extend_from_slice(&second[..cut]);
+            let (records, used) = decode_all(&torn);
+            assert_eq!(records.len(), 1, "cut at {cut}");
+            assert_eq!(used, whole);
+        }
+        log.extend(second);
+        assert_eq!(decode_all(&log).0.len(), 2);
+    }
+
+    #[test]
+    fn a_flipped_byte_ends_the_log_there() {
+        let mut log = encode(&record(0));
+        let first = log.len();
+        log.extend(encode(&record(1)));
+        log[first + 12] ^= 0x40;
+        let (records, used) = decode_all(&log);
+        assert_eq!(records.len(), 1);
+        assert_eq!(used, first);
+    }
+
+    #[test]
+    fn garbage_never_panics_or_allocates_wildly() {
+        let mut junk = b"LFDR".to_vec();
+        junk.extend_from_slice(&u32::MAX.to_le_bytes());
+        junk.extend_from_slice(&[0; 16]);
+        assert!(decode_all(&junk).0.is_empty());
+        assert!(decode_all(&[]).0.is_empty());
+    }
+}

@@ -1,0 +1,201 @@
+//! Bindings of `lifd_core::buffer`: the on-disk episode store. The Python face is
+//! `lifd.data.EpisodeStore`, which checks names, dtypes and shapes before calling in here.
+
+use std::path::PathBuf;
+
+use lifd_core::buffer::sampler::{draw, gather, Rng, WindowSpec};
+use lifd_core::buffer::schema::Schema;
+use lifd_core::buffer::store::Store;
+use numpy::{IntoPyArray, PyArray1, PyReadonlyArray1, PyReadwriteArray1};
+use pyo3::prelude::*;
+
+use crate::errors::{raise, InvalidInputError};
+
+fn json_error(what: &str) -> impl FnOnce(serde_json::Error) -> PyErr + '_ {
+    move |e| InvalidInputError::new_err(format!("{what} is not valid JSON: {e}"))
+}
+
+/// `(episodes, starts)` of drawn windows, as returned to Python.
+type Drawn<'py> = (Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>);
+
+/// The native episode store (use lifd.data.EpisodeStore).
+#[pyclass(name = "EpisodeStore", module = "lifd._core")]
+pub struct PyEpisodeStore {
+    inner: Store,
+}
+
+fn contiguous<'a>(a: &'a PyReadonlyArray1<'_, u8>, what: &str) -> PyResult<&'a [u8]> {
+    a.as_slice()
+        .map_err(|_| InvalidInputError::new_err(format!("{what} must be a contiguous uint8 array")))
+}
+
+#[pymethods]
+impl PyEpisodeStore {
+    /// Create a store at path (absent or an empty directory) and open it for writing.
+    ///
+    /// Args:
+    ///     path: directory of the store.
+    ///     schema_json: {"version": 1, "fields": [{"name", "dtype", "shape", "allow_nan"}]}.
+    #[staticmethod]
+    fn create(py: Python<'_>, path: PathBuf, schema_json: &str) -> PyResult<Self> {
+        let schema: Schema = serde_json::from_str(schema_json).map_err(json_error("schema"))?;
+        let schema = raise(Schema::new(schema.fields))?;
+        let inner = py.detach(|| raise(Store::create(&path, schema)))?;
+        Ok(Self { inner })
+    }
+
+    /// Open an existing store; writable takes the one writer's lock and cuts any uncommitted
+    /// tail a killed writer left behind.
+    #[staticmethod]
+    #[pyo3(signature = (path, writable = false))]
+    fn open(py: Python<'_>, path: PathBuf, writable: bool) -> PyResult<Self> {
+        let inner = py.detach(|| raise(Store::open(&path, writable)))?;
+        Ok(Self { inner })
+    }
+
+    /// The schema as JSON.
+    fn schema_json(&self) -> String {
+        serde_json::to_string(self.inner.schema()).unwrap_or_default()
+    }
+
+    /// The store's directory.
+    #[getter]
+    fn path(&self) -> PathBuf {
+        self.inner.dir().to_owned()
+    }
+
+    fn __len__(&self) -> usize {
+        self.inner.len()
+    }
+
+    /// Steps of every committed episode, as int64 (E,).
+    fn lengths<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
+        let v: Vec<i64> = self.inner.lengths().into_iter().map(|l| l as i64).collect();
+        v.into_pyarray(py)
+    }
+
+    /// Read episodes committed since the last call; returns the episode count.
+    fn refresh(&mut self) -> PyResult<usize> {
+        raise(self.inner.refresh())
+    }
+
+    /// Episode i's metadata as JSON.
+    fn meta_json(&self, i: usize) -> PyResult<String> {
+        Ok(raise(self.inner.record(i))?.meta.to_string())
+    }
+
+    /// (segment path, byte offset, byte length) of field f of episode i.
+    fn extent(&self, i: usize, f: usize) -> PyResult<(PathBuf, u64, u64)> {
+        let r = raise(self.inner.record(i))?;
+        let x = r.extents.get(f).ok_or_else(|| {
+            InvalidInputError::new_err(format!("field index {f} is out of range"))
+        })?;
+        Ok((self.inner.segment_path(f), x.offset, x.bytes))
+    }
+
+    /// Recompute episode i's checksums; raises CorruptDataError naming the field.
+    fn verify(&self, py: Python<'_>, i: usize) -> PyResult<()> {
+        py.detach(|| raise(self.inner.verify(i)))
+    }
+
+    /// Start an episode with metadata (a JSON object).
+    fn begin_episode(&mut self, meta_json: &str) -> PyResult<()> {
+        let meta: serde_json::Value =
+            serde_json::from_str(meta_json).map_err(json_error("episode metadata"))?;
+        raise(self.inner.begin_episode(meta))
+    }
+
+    /// Append steps: fields[k] is the flat uint8 view of schema field k for all of them.
+    fn append(
+        &mut self,
+        py: Python<'_>,
+        fields: Vec<PyReadonlyArray1<'_, u8>>,
+        steps: u64,
+    ) -> PyResult<()> {
+        let slices: Vec<&[u8]> = fields
+            .iter()
+            .map(|a| contiguous(a, "a field"))
+            .collect::<PyResult<_>>()?;
+        let inner = &mut self.inner;
+        py.detach(|| raise(inner.append(&slices, steps)))
+    }
+
+    /// Commit the open episode (its bytes, then its record, reach the disk); returns its index.
+    fn end_episode(&mut self, py: Python<'_>) -> PyResult<u64> {
+        let inner = &mut self.inner;
+        py.detach(|| raise(inner.end_episode()))
+    }
+
+    /// Drop the open episode.
+    fn abort_episode(&mut self) -> PyResult<()> {
+        raise(self.inner.abort_episode())
+    }
+
+    /// Whether an episode is open.
+    fn in_episode(&self) -> bool {
+        self.inner.in_episode()
+    }
+
+    /// Draw windows: returns (episodes, starts), int64 (B,) each; starts < 0 when padded.
+    #[pyo3(signature = (batch, length, pad = false, per_episode = false, seed = 0))]
+    fn draw<'py>(
+        &self,
+        py: Python<'py>,
+        batch: usize,
+        length: u64,
+        pad: bool,
+        per_episode: bool,
+        seed: u64,
+    ) -> PyResult<Drawn<'py>> {
+        let spec = WindowSpec {
+            batch,
+            length,
+            pad,
+            per_episode,
+        };
+        let (eps, starts) = raise(draw(&self.inner.lengths(), spec, &mut Rng::new(seed)))?;
+        let eps: Vec<i64> = eps.into_iter().map(|e| e as i64).collect();
+        Ok((eps.into_pyarray(py), starts.into_pyarray(py)))
+    }
+
+    /// Copy field f of each window into out (flat uint8, B*T*step bytes) and the existence of
+    /// each step into valid (flat bool, B*T); reads run in parallel without the GIL.
+    #[allow(clippy::too_many_arguments)] // mirrors the Python call; grouping would not help
+    fn gather(
+        &self,
+        py: Python<'_>,
+        f: usize,
+        episodes: PyReadonlyArray1<'_, i64>,
+        starts: PyReadonlyArray1<'_, i64>,
+        length: u64,
+        mut out: PyReadwriteArray1<'_, u8>,
+        mut valid: PyReadwriteArray1<'_, bool>,
+    ) -> PyResult<()> {
+        if f >= self.inner.schema().fields.len() {
+            return Err(InvalidInputError::new_err(format!(
+                "field index {f} is out of range"
+            )));
+        }
+        let eps = episodes.as_array();
+        if let Some(bad) = eps.iter().find(|&&e| e < 0) {
+            return Err(InvalidInputError::new_err(format!(
+                "episode index {bad} is negative"
+            )));
+        }
+        let eps: Vec<u64> = eps.iter().map(|&e| e as u64).collect();
+        let starts: Vec<i64> = starts.as_array().to_vec();
+        let out = out
+            .as_slice_mut()
+            .map_err(|_| InvalidInputError::new_err("out must be contiguous"))?;
+        let valid = valid
+            .as_slice_mut()
+            .map_err(|_| InvalidInputError::new_err("valid must be contiguous"))?;
+        let inner = &self.inner;
+        py.detach(|| raise(gather(inner, f, &eps, &starts, length, out, valid)))
+    }
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PyEpisodeStore>()?;
+    Ok(())
+}
