@@ -256,7 +256,7 @@ class LifdBackend(Backend):
 
     def gather(self, episodes: I64, starts: I64, window: int) -> Batch:
         w = self.reader.gather_windows(episodes, starts, window, NAMES)
-        return {k: w[k] for k in NAMES}
+        return {k: w.data[k] for k in NAMES}
 
     def close(self) -> None:
         close = getattr(getattr(self, "reader", None), "close", None)

@@ -11,6 +11,7 @@ standard exceptions keeps working. The native core (``lifd._core``) raises these
     │   ├── ShapeError                      wrong rank, mismatched or empty dimensions
     │   ├── NonFiniteError                  NaN or inf where a finite number is needed
     │   ├── ZeroNormError                   a token with zero norm (cosine undefined)
+    │   ├── UnknownFieldError (KeyError)    a field name the store does not have
     │   └── ConfigError                     an unknown, mistyped or out-of-range config field
     ├── InvalidDtypeError (TypeError)       an array of the wrong dtype
     ├── InfeasibleAssignmentError (ValueError)  no finite-cost assignment exists
@@ -36,6 +37,7 @@ __all__ = [
     "StoreError",
     "StoreIOError",
     "StoreStateError",
+    "UnknownFieldError",
     "ZeroNormError",
 ]
 
@@ -58,6 +60,14 @@ class NonFiniteError(InvalidInputError):
 
 class ZeroNormError(InvalidInputError):
     """A token has zero Euclidean norm, so its cosine similarity is undefined."""
+
+
+class UnknownFieldError(InvalidInputError, KeyError):
+    """A field name the episode store does not have (also a KeyError, for mappings)."""
+
+    def __str__(self) -> str:
+        """The message itself (KeyError would quote it)."""
+        return str(self.args[0]) if self.args else ""
 
 
 class ConfigError(InvalidInputError):

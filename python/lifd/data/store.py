@@ -30,7 +30,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from lifd import _core
-from lifd.errors import InvalidDtypeError, InvalidInputError, SchemaMismatchError, ShapeError
+from lifd.errors import (
+    CorruptDataError,
+    InvalidDtypeError,
+    InvalidInputError,
+    SchemaMismatchError,
+    ShapeError,
+    UnknownFieldError,
+)
 
 __all__ = ["DTypeName", "Episode", "EpisodeStore", "Field", "Windows"]
 
@@ -69,10 +76,16 @@ class Field:
             raise InvalidInputError(
                 f"field {self.name!r}: unknown dtype {self.dtype!r}; use one of {list(_NUMPY)}"
             )
+        if not isinstance(self.shape, tuple | list):
+            raise ShapeError(f"field {self.name!r}: shape must be a tuple of ints, got {self.shape!r}")
         shape: tuple[object, ...] = tuple(self.shape)
-        if not all(isinstance(s, int | np.integer) and s > 0 for s in shape):
+        ok = all(
+            isinstance(s, int | np.integer) and not isinstance(s, bool | np.bool_) and s > 0
+            for s in shape
+        )
+        if not ok:
             raise ShapeError(f"field {self.name!r}: shape must be positive ints, got {shape}")
-        object.__setattr__(self, "shape", tuple(operator.index(s) for s in self.shape))
+        object.__setattr__(self, "shape", tuple(operator.index(s) for s in self.shape))  # type: ignore[call-overload]
 
     @property
     def numpy_dtype(self) -> np.dtype[Any]:
@@ -192,11 +205,14 @@ class EpisodeStore:
             StoreStateError: another process is writing (with ``writable``).
             SchemaMismatchError: the store's fields differ from ``fields``.
         """
-        store = cls(_core.EpisodeStore.open(os.fspath(path), writable))
+        # Compare schemas on a read-only handle first, so a refused open never holds the lock.
+        store = cls(_core.EpisodeStore.open(os.fspath(path), False))
         if fields is not None and tuple(fields) != store.fields:
             raise SchemaMismatchError(
                 f"{os.fspath(path)} has fields {list(store.fields)}, expected {list(fields)}"
             )
+        if writable:
+            store = cls(_core.EpisodeStore.open(os.fspath(path), True))
         return store
 
     def __enter__(self) -> EpisodeStore:
@@ -209,9 +225,15 @@ class EpisodeStore:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        """Drops an episode left open (committed episodes are never affected)."""
-        if self._core.in_episode():
-            self._core.abort_episode()
+        """Closes the store (see :meth:`close`)."""
+        self.close()
+
+    def close(self) -> None:
+        """Drops an episode left open and releases the writer's lock; reading still works.
+
+        Committed episodes are never affected.
+        """
+        self._core.close_writer()
 
     # --- reading -------------------------------------------------------------------------
 
@@ -248,9 +270,8 @@ class EpisodeStore:
 
     def filter(self, **meta: Any) -> list[int]:  # noqa: ANN401 - metadata values are any JSON
         """Indices of the episodes whose metadata has every given key equal to the given value."""
-        return [
-            i for i in range(len(self)) if all(self.meta(i).get(k) == v for k, v in meta.items())
-        ]
+        metas = (self.meta(i) for i in range(len(self)))
+        return [i for i, m in enumerate(metas) if all(k in m and m[k] == v for k, v in meta.items())]
 
     def verify(self, index: int | None = None) -> None:
         """Recomputes checksums of one episode or of all.
@@ -275,14 +296,18 @@ class EpisodeStore:
         f = self._field(name)
         path, offset, nbytes = self._core.extent(index, self._index[name])
         steps = int(self.lengths[index])
-        assert nbytes == steps * f.numpy_dtype.itemsize * int(np.prod(f.shape, dtype=np.int64))
+        if os.path.getsize(path) < offset + nbytes:
+            raise CorruptDataError(
+                f"episode {index}, field {name!r}: the segment file is shorter than the committed "
+                "data (it was truncated)"
+            )
         return np.memmap(
             path, dtype=f.numpy_dtype, mode="r", offset=offset, shape=(steps, *f.shape)
         )
 
     def _field(self, name: str) -> Field:
         if name not in self._index:
-            raise InvalidInputError(
+            raise UnknownFieldError(
                 f"no field {name!r} in this store; fields: {[f.name for f in self.fields]}"
             )
         return self.fields[self._index[name]]
@@ -313,8 +338,8 @@ class EpisodeStore:
         Returns:
             :class:`Windows` with (B, T, *shape) arrays.
         """
-        if seed < 0:
-            raise InvalidInputError(f"seed must be >= 0, got {seed}")
+        if not 0 <= seed < 2**64:
+            raise InvalidInputError(f"seed must be in [0, 2**64), got {seed}")
         episodes, starts = self._core.draw(batch, length, pad, per_episode, seed)
         return self.gather_windows(episodes, starts, length, fields)
 
@@ -378,6 +403,7 @@ class EpisodeStore:
             text = json.dumps(dict(meta or {}), allow_nan=False)
         except (TypeError, ValueError) as e:
             raise InvalidInputError(f"episode metadata must be JSON-serialisable: {e}") from e
+        _check_json_ints(meta or {}, "meta")
         self._core.begin_episode(text)
 
     def append(self, step: Mapping[str, ArrayLike]) -> None:
@@ -422,23 +448,48 @@ class EpisodeStore:
         self._core.append(flat, steps)
 
 
+def _check_json_ints(value: object, where: str) -> None:
+    """Refuses integers the store's JSON cannot hold exactly (beyond 64 bits)."""
+    if isinstance(value, bool):
+        return
+    if isinstance(value, int) and not -(2**63) <= value < 2**64:
+        raise InvalidInputError(
+            f"{where} = {value} does not fit in 64 bits; store it as a string"
+        )
+    if isinstance(value, Mapping):
+        for k, v in value.items():
+            _check_json_ints(v, f"{where}.{k}")
+    elif isinstance(value, list | tuple):
+        for i, v in enumerate(value):
+            _check_json_ints(v, f"{where}[{i}]")
+
+
 def _as_field_array(value: ArrayLike, field: Field) -> NDArray[Any]:
     """``value`` as an array of the field's dtype.
 
-    Numpy arrays must already have it (no silent casts); Python numbers and lists are converted
-    when no information is lost.
+    Numpy arrays and scalars must already have it (no silent casts); Python numbers and lists
+    are converted when nothing is lost: integer fields need exact values, float fields accept
+    rounding but not overflow.
     """
-    if isinstance(value, np.ndarray):
-        if value.dtype != field.numpy_dtype:
+    target = field.numpy_dtype
+    if isinstance(value, np.ndarray | np.generic):
+        if value.dtype != target:
             raise InvalidDtypeError(
                 f"field {field.name!r} is {field.dtype} but got {value.dtype}; convert it with "
-                f".astype(np.{field.numpy_dtype.name})"
+                f".astype(np.{target.name})"
             )
-        return value
+        return np.asarray(value)
     src = np.asarray(value)
-    if not np.can_cast(src.dtype, field.numpy_dtype, casting="same_kind"):
+    if src.dtype.kind not in "biuf" or (target.kind == "b" and src.dtype.kind != "b"):
+        raise InvalidDtypeError(f"field {field.name!r} is {field.dtype}; got values of {src.dtype}")
+    with np.errstate(all="ignore"):
+        out = src.astype(target)
+        if target.kind == "f":
+            lossless = bool(np.all(np.isfinite(out) | ~np.isfinite(src)))
+        else:
+            lossless = bool(np.array_equal(out.astype(src.dtype), src))
+    if not lossless:
         raise InvalidDtypeError(
-            f"field {field.name!r} is {field.dtype}; values of kind {src.dtype} do not convert "
-            "without loss"
+            f"field {field.name!r} is {field.dtype}; the given values do not fit it without loss"
         )
-    return src.astype(field.numpy_dtype)
+    return out

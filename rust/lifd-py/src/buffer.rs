@@ -131,6 +131,11 @@ impl PyEpisodeStore {
         raise(self.inner.abort_episode())
     }
 
+    /// Drop an open episode and release the writer's lock (reading still works).
+    fn close_writer(&mut self) -> PyResult<()> {
+        raise(self.inner.close_writer())
+    }
+
     /// Whether an episode is open.
     fn in_episode(&self) -> bool {
         self.inner.in_episode()

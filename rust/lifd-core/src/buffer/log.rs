@@ -65,6 +65,21 @@ pub fn decode_all(bytes: &[u8]) -> (Vec<Record>, usize) {
     (records, at)
 }
 
+/// The position of the first intact record that starts after byte `from` (a record following
+/// damage, as opposed to a torn tail), if any.
+#[must_use]
+pub fn find_record_after(bytes: &[u8], from: usize) -> Option<usize> {
+    let mut at = from + 1;
+    while at + HEADER <= bytes.len() {
+        let next = bytes[at..].windows(4).position(|w| w == MAGIC)? + at;
+        if decode_one(&bytes[next..]).is_some() {
+            return Some(next);
+        }
+        at = next + 1;
+    }
+    None
+}
+
 fn decode_one(bytes: &[u8]) -> Option<(Record, usize)> {
     if bytes.len() < HEADER || &bytes[..4] != MAGIC {
         return None;
@@ -133,6 +148,20 @@ mod tests {
         let (records, used) = decode_all(&log);
         assert_eq!(records.len(), 1);
         assert_eq!(used, first);
+    }
+
+    #[test]
+    fn damage_followed_by_intact_records_is_told_apart_from_a_torn_tail() {
+        let mut log = encode(&record(0));
+        let second = log.len();
+        log.extend(encode(&record(1)));
+        let third = log.len();
+        log.extend(encode(&record(2)));
+        log[second + 12] ^= 0x40;
+        let (_, used) = decode_all(&log);
+        assert_eq!(find_record_after(&log, used), Some(third));
+        let torn = &log[..third - 3];
+        assert_eq!(find_record_after(torn, decode_all(torn).1), None);
     }
 
     #[test]

@@ -5,7 +5,7 @@ use std::io::{BufWriter, Read, Seek, SeekFrom, Write};
 use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 
-use super::log::{decode_all, encode, Extent, Record};
+use super::log::{decode_all, encode, find_record_after, Extent, Record};
 use super::schema::{has_nan, Schema};
 use crate::{Error, Result};
 
@@ -155,6 +155,18 @@ impl Store {
         let log_path = self.dir.join(LOG_FILE);
         let bytes = fs::read(&log_path).map_err(io(&log_path, "reading the commit log"))?;
         let (records, used) = decode_all(&bytes);
+        if let Some(at) = find_record_after(&bytes, used) {
+            // Not a torn tail: intact commits follow the damage. Cutting here would delete them.
+            return Err(Error::Corrupt {
+                episode: records.len() as u64,
+                field: LOG_FILE.into(),
+                detail: format!(
+                    "the commit log is damaged at byte {used} but intact records follow at byte \
+                     {at}; refusing to truncate it (open read-only to read the episodes before \
+                     the damage)"
+                ),
+            });
+        }
         let log = OpenOptions::new()
             .write(true)
             .open(&log_path)
@@ -469,6 +481,19 @@ impl Store {
             f.set_len(end).map_err(io(&dir, "truncating"))?;
             f.seek(SeekFrom::Start(end)).map_err(io(&dir, "seeking"))?;
         }
+        Ok(())
+    }
+
+    /// Drops the open episode, if any, and gives up writing: the lock is released and the
+    /// store stays open for reading.
+    ///
+    /// # Errors
+    /// [`Error::Io`] when truncating an open episode fails.
+    pub fn close_writer(&mut self) -> Result<()> {
+        if self.in_episode() {
+            self.abort_episode()?;
+        }
+        self.writer = None;
         Ok(())
     }
 
