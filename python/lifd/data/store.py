@@ -77,7 +77,9 @@ class Field:
                 f"field {self.name!r}: unknown dtype {self.dtype!r}; use one of {list(_NUMPY)}"
             )
         if not isinstance(self.shape, tuple | list):
-            raise ShapeError(f"field {self.name!r}: shape must be a tuple of ints, got {self.shape!r}")
+            raise ShapeError(
+                f"field {self.name!r}: shape must be a tuple of ints, got {self.shape!r}"
+            )
         shape: tuple[object, ...] = tuple(self.shape)
         ok = all(
             isinstance(s, int | np.integer) and not isinstance(s, bool | np.bool_) and s > 0
@@ -271,7 +273,9 @@ class EpisodeStore:
     def filter(self, **meta: Any) -> list[int]:  # noqa: ANN401 - metadata values are any JSON
         """Indices of the episodes whose metadata has every given key equal to the given value."""
         metas = (self.meta(i) for i in range(len(self)))
-        return [i for i, m in enumerate(metas) if all(k in m and m[k] == v for k, v in meta.items())]
+        return [
+            i for i, m in enumerate(metas) if all(k in m and m[k] == v for k, v in meta.items())
+        ]
 
     def verify(self, index: int | None = None) -> None:
         """Recomputes checksums of one episode or of all.
@@ -453,9 +457,7 @@ def _check_json_ints(value: object, where: str) -> None:
     if isinstance(value, bool):
         return
     if isinstance(value, int) and not -(2**63) <= value < 2**64:
-        raise InvalidInputError(
-            f"{where} = {value} does not fit in 64 bits; store it as a string"
-        )
+        raise InvalidInputError(f"{where} = {value} does not fit in 64 bits; store it as a string")
     if isinstance(value, Mapping):
         for k, v in value.items():
             _check_json_ints(v, f"{where}.{k}")
