@@ -87,7 +87,7 @@ class Field:
         )
         if not ok:
             raise ShapeError(f"field {self.name!r}: shape must be positive ints, got {shape}")
-        object.__setattr__(self, "shape", tuple(operator.index(s) for s in self.shape))  # type: ignore[call-overload]
+        object.__setattr__(self, "shape", tuple(operator.index(s) for s in self.shape))
 
     @property
     def numpy_dtype(self) -> np.dtype[Any]:
