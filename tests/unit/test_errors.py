@@ -14,22 +14,34 @@ import lifd.errors
 from lifd import _core, sci
 from lifd.errors import (
     ConfigError,
+    CorruptDataError,
     InfeasibleAssignmentError,
     InvalidDtypeError,
     InvalidInputError,
     LifdError,
     NonFiniteError,
+    SchemaMismatchError,
     ShapeError,
+    StoreError,
+    StoreIOError,
+    StoreStateError,
+    UnknownFieldError,
     ZeroNormError,
 )
 
 ALL = (
     ConfigError,
+    CorruptDataError,
     InfeasibleAssignmentError,
     InvalidDtypeError,
     InvalidInputError,
     NonFiniteError,
+    SchemaMismatchError,
     ShapeError,
+    StoreError,
+    StoreIOError,
+    StoreStateError,
+    UnknownFieldError,
     ZeroNormError,
 )
 
@@ -90,6 +102,12 @@ def test_infeasible_is_a_value_error_but_not_invalid_input():
         (ConfigError, (InvalidInputError,)),
         (InvalidDtypeError, (LifdError, TypeError)),
         (InfeasibleAssignmentError, (LifdError, ValueError)),
+        (UnknownFieldError, (InvalidInputError, KeyError)),
+        (StoreError, (LifdError,)),
+        (StoreIOError, (StoreError, OSError)),
+        (CorruptDataError, (StoreError,)),
+        (StoreStateError, (StoreError,)),
+        (SchemaMismatchError, (StoreError, ValueError)),
     ],
 )
 def test_direct_bases(cls: type[Exception], bases: tuple[type, ...]):
@@ -105,8 +123,14 @@ def test_package_reexports_the_base_class():
 def test_classes_can_be_raised_and_caught_as_builtins(cls: type[Exception]):
     with pytest.raises(LifdError, match="boom"):
         raise cls("boom")
-    builtin = TypeError if cls is InvalidDtypeError else ValueError
-    if cls is not LifdError:
+    builtin = {
+        InvalidDtypeError: TypeError,
+        StoreIOError: OSError,
+        StoreError: None,
+        StoreStateError: None,
+        CorruptDataError: None,
+    }.get(cls, ValueError)
+    if cls is not LifdError and builtin is not None:
         with pytest.raises(builtin):
             raise cls("boom")
 
