@@ -41,6 +41,7 @@ typecheck: ## mypy strict on python/lifd and stubtest of lifd._core
 bench: setup ## criterion benches, then the Python side-by-side comparison
 	cargo bench -p lifd-benches
 	$(VENV)/python benches/python/bench_sci.py
+	$(VENV)/python benches/python/bench_buffer.py
 
 fmt: ## apply rustfmt and ruff format
 	cargo fmt --all
