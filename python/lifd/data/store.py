@@ -172,16 +172,27 @@ class EpisodeStore:
             InvalidInputError: a bad schema (no fields, duplicate or invalid names).
             StoreStateError: ``path`` is a non-empty directory.
         """
-        if not fields:
-            raise InvalidInputError("a store needs at least one field")
-        schema = {
-            "version": 1,
-            "fields": [
-                {"name": f.name, "dtype": f.dtype, "shape": list(f.shape), "allow_nan": f.allow_nan}
-                for f in fields
-            ],
-        }
-        return cls(_core.EpisodeStore.create(os.fspath(path), json.dumps(schema)))
+        return cls(_core.EpisodeStore.create(os.fspath(path), _schema_json(fields)))
+
+    @classmethod
+    def in_memory(cls, fields: Sequence[Field], capacity: int) -> EpisodeStore:
+        """An in-memory store keeping the ``capacity`` most recent episodes.
+
+        It is the online memory of rollouts and deployment: committing one more episode than
+        ``capacity`` evicts the oldest.
+
+        Args:
+            fields: the per-step fields.
+            capacity: the most committed episodes kept.
+
+        Returns:
+            The store; reading, sampling and writing work as on disk, episode arrays are copies.
+        """
+        if not 0 < capacity < 2**63:
+            raise InvalidInputError(
+                f"capacity must be a positive number of episodes, got {capacity}"
+            )
+        return cls(_core.EpisodeStore.memory(_schema_json(fields), capacity))
 
     @classmethod
     def open(
@@ -240,9 +251,20 @@ class EpisodeStore:
     # --- reading -------------------------------------------------------------------------
 
     @property
-    def path(self) -> str:
-        """The store's directory."""
-        return os.fspath(self._core.path)
+    def path(self) -> str | None:
+        """The store's directory; None for an in-memory store."""
+        p = self._core.path
+        return None if p is None else os.fspath(p)
+
+    @property
+    def in_memory_store(self) -> bool:
+        """Whether the store lives in memory (see :meth:`in_memory`)."""
+        return self._core.is_memory()
+
+    @property
+    def evicted(self) -> int:
+        """Episodes an in-memory store has evicted so far (0 on disk)."""
+        return self._core.evicted()
 
     def __len__(self) -> int:
         """Number of committed episodes visible to this handle."""
@@ -298,8 +320,13 @@ class EpisodeStore:
 
     def _field_array(self, index: int, name: str) -> NDArray[Any]:
         f = self._field(name)
-        path, offset, nbytes = self._core.extent(index, self._index[name])
         steps = int(self.lengths[index])
+        if self._core.is_memory():
+            out = np.empty((steps, *f.shape), dtype=f.numpy_dtype)
+            self._core.read(index, self._index[name], out.reshape(-1).view(np.uint8))
+            out.flags.writeable = False
+            return out
+        path, offset, nbytes = self._core.extent(index, self._index[name])
         if os.path.getsize(path) < offset + nbytes:
             raise CorruptDataError(
                 f"episode {index}, field {name!r}: the segment file is shorter than the committed "
@@ -450,6 +477,20 @@ class EpisodeStore:
         if not steps:
             raise ShapeError("extend needs at least one step")
         self._core.append(flat, steps)
+
+
+def _schema_json(fields: Sequence[Field]) -> str:
+    if not fields:
+        raise InvalidInputError("a store needs at least one field")
+    return json.dumps(
+        {
+            "version": 1,
+            "fields": [
+                {"name": f.name, "dtype": f.dtype, "shape": list(f.shape), "allow_nan": f.allow_nan}
+                for f in fields
+            ],
+        }
+    )
 
 
 def _check_json_ints(value: object, where: str) -> None:

@@ -3,13 +3,15 @@
 
 use std::path::PathBuf;
 
+use lifd_core::buffer::memory::MemoryStore;
 use lifd_core::buffer::sampler::{draw, gather, Rng, WindowSpec};
 use lifd_core::buffer::schema::Schema;
+use lifd_core::buffer::source::Source;
 use lifd_core::buffer::store::Store;
 use numpy::{IntoPyArray, PyArray1, PyReadonlyArray1, PyReadwriteArray1};
 use pyo3::prelude::*;
 
-use crate::errors::{raise, InvalidInputError};
+use crate::errors::{raise, InvalidInputError, StoreStateError};
 
 fn json_error(what: &str) -> impl FnOnce(serde_json::Error) -> PyErr + '_ {
     move |e| InvalidInputError::new_err(format!("{what} is not valid JSON: {e}"))
@@ -18,10 +20,34 @@ fn json_error(what: &str) -> impl FnOnce(serde_json::Error) -> PyErr + '_ {
 /// `(episodes, starts)` of drawn windows, as returned to Python.
 type Drawn<'py> = (Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>);
 
+/// On disk, or a bounded ring in memory.
+enum Backend {
+    Disk(Store),
+    Memory(MemoryStore),
+}
+
+impl Backend {
+    fn source(&self) -> &dyn Source {
+        match self {
+            Self::Disk(s) => s,
+            Self::Memory(m) => m,
+        }
+    }
+
+    fn disk(&self, what: &str) -> PyResult<&Store> {
+        match self {
+            Self::Disk(s) => Ok(s),
+            Self::Memory(_) => Err(StoreStateError::new_err(format!(
+                "an in-memory store has no {what}"
+            ))),
+        }
+    }
+}
+
 /// The native episode store (use lifd.data.EpisodeStore).
 #[pyclass(name = "EpisodeStore", module = "lifd._core")]
 pub struct PyEpisodeStore {
-    inner: Store,
+    inner: Backend,
 }
 
 fn contiguous<'a>(a: &'a PyReadonlyArray1<'_, u8>, what: &str) -> PyResult<&'a [u8]> {
@@ -40,8 +66,10 @@ impl PyEpisodeStore {
     fn create(py: Python<'_>, path: PathBuf, schema_json: &str) -> PyResult<Self> {
         let schema: Schema = serde_json::from_str(schema_json).map_err(json_error("schema"))?;
         let schema = raise(Schema::new(schema.fields))?;
-        let inner = py.detach(|| raise(Store::create(&path, schema)))?;
-        Ok(Self { inner })
+        let store = py.detach(|| raise(Store::create(&path, schema)))?;
+        Ok(Self {
+            inner: Backend::Disk(store),
+        })
     }
 
     /// Open an existing store; writable takes the one writer's lock and cuts any uncommitted
@@ -49,60 +77,125 @@ impl PyEpisodeStore {
     #[staticmethod]
     #[pyo3(signature = (path, writable = false))]
     fn open(py: Python<'_>, path: PathBuf, writable: bool) -> PyResult<Self> {
-        let inner = py.detach(|| raise(Store::open(&path, writable)))?;
-        Ok(Self { inner })
+        let store = py.detach(|| raise(Store::open(&path, writable)))?;
+        Ok(Self {
+            inner: Backend::Disk(store),
+        })
+    }
+
+    /// An in-memory store keeping at most capacity committed episodes (oldest evicted first).
+    #[staticmethod]
+    fn memory(schema_json: &str, capacity: usize) -> PyResult<Self> {
+        let schema: Schema = serde_json::from_str(schema_json).map_err(json_error("schema"))?;
+        let schema = raise(Schema::new(schema.fields))?;
+        Ok(Self {
+            inner: Backend::Memory(raise(MemoryStore::new(schema, capacity))?),
+        })
+    }
+
+    /// Whether the store lives in memory.
+    fn is_memory(&self) -> bool {
+        matches!(self.inner, Backend::Memory(_))
+    }
+
+    /// Episodes evicted so far (in-memory stores; 0 on disk).
+    fn evicted(&self) -> u64 {
+        match &self.inner {
+            Backend::Memory(m) => m.evicted(),
+            Backend::Disk(_) => 0,
+        }
+    }
+
+    /// Copy all of field f of episode i into out (flat uint8).
+    fn read(
+        &self,
+        py: Python<'_>,
+        i: usize,
+        f: usize,
+        mut out: PyReadwriteArray1<'_, u8>,
+    ) -> PyResult<()> {
+        let src = self.inner.source();
+        let steps = *src.lengths().get(i).ok_or_else(|| {
+            InvalidInputError::new_err(format!("episode index {i} is out of range"))
+        })?;
+        let out = out
+            .as_slice_mut()
+            .map_err(|_| InvalidInputError::new_err("out must be contiguous"))?;
+        py.detach(|| raise(src.read(i, f, 0, steps, out)))
     }
 
     /// The schema as JSON.
     fn schema_json(&self) -> String {
-        serde_json::to_string(self.inner.schema()).unwrap_or_default()
+        serde_json::to_string(self.inner.source().schema()).unwrap_or_default()
     }
 
-    /// The store's directory.
+    /// The store's directory (None in memory).
     #[getter]
-    fn path(&self) -> PathBuf {
-        self.inner.dir().to_owned()
+    fn path(&self) -> Option<PathBuf> {
+        self.inner
+            .disk("directory")
+            .ok()
+            .map(|s| s.dir().to_owned())
     }
 
     fn __len__(&self) -> usize {
-        self.inner.len()
+        self.inner.source().lengths().len()
     }
 
     /// Steps of every committed episode, as int64 (E,).
     fn lengths<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
-        let v: Vec<i64> = self.inner.lengths().into_iter().map(|l| l as i64).collect();
+        let v: Vec<i64> = self
+            .inner
+            .source()
+            .lengths()
+            .into_iter()
+            .map(|l| l as i64)
+            .collect();
         v.into_pyarray(py)
     }
 
     /// Read episodes committed since the last call; returns the episode count.
     fn refresh(&mut self) -> PyResult<usize> {
-        raise(self.inner.refresh())
+        match &mut self.inner {
+            Backend::Disk(s) => raise(s.refresh()),
+            Backend::Memory(m) => Ok(m.lengths().len()),
+        }
     }
 
     /// Episode i's metadata as JSON.
     fn meta_json(&self, i: usize) -> PyResult<String> {
-        Ok(raise(self.inner.record(i))?.meta.to_string())
+        match &self.inner {
+            Backend::Disk(s) => Ok(raise(s.record(i))?.meta.to_string()),
+            Backend::Memory(m) => Ok(raise(m.meta(i))?.to_string()),
+        }
     }
 
     /// (segment path, byte offset, byte length) of field f of episode i.
     fn extent(&self, i: usize, f: usize) -> PyResult<(PathBuf, u64, u64)> {
-        let r = raise(self.inner.record(i))?;
+        let store = self.inner.disk("files")?;
+        let r = raise(store.record(i))?;
         let x = r.extents.get(f).ok_or_else(|| {
             InvalidInputError::new_err(format!("field index {f} is out of range"))
         })?;
-        Ok((self.inner.segment_path(f), x.offset, x.bytes))
+        Ok((store.segment_path(f), x.offset, x.bytes))
     }
 
     /// Recompute episode i's checksums; raises CorruptDataError naming the field.
     fn verify(&self, py: Python<'_>, i: usize) -> PyResult<()> {
-        py.detach(|| raise(self.inner.verify(i)))
+        match &self.inner {
+            Backend::Disk(s) => py.detach(|| raise(s.verify(i))),
+            Backend::Memory(m) => raise(m.meta(i).map(|_| ())),
+        }
     }
 
     /// Start an episode with metadata (a JSON object).
     fn begin_episode(&mut self, meta_json: &str) -> PyResult<()> {
         let meta: serde_json::Value =
             serde_json::from_str(meta_json).map_err(json_error("episode metadata"))?;
-        raise(self.inner.begin_episode(meta))
+        match &mut self.inner {
+            Backend::Disk(s) => raise(s.begin_episode(meta)),
+            Backend::Memory(m) => raise(m.begin_episode(meta)),
+        }
     }
 
     /// Append steps: fields[k] is the flat uint8 view of schema field k for all of them.
@@ -116,29 +209,43 @@ impl PyEpisodeStore {
             .iter()
             .map(|a| contiguous(a, "a field"))
             .collect::<PyResult<_>>()?;
-        let inner = &mut self.inner;
-        py.detach(|| raise(inner.append(&slices, steps)))
+        match &mut self.inner {
+            Backend::Disk(s) => py.detach(|| raise(s.append(&slices, steps))),
+            Backend::Memory(m) => py.detach(|| raise(m.append(&slices, steps))),
+        }
     }
 
     /// Commit the open episode (its bytes, then its record, reach the disk); returns its index.
     fn end_episode(&mut self, py: Python<'_>) -> PyResult<u64> {
-        let inner = &mut self.inner;
-        py.detach(|| raise(inner.end_episode()))
+        match &mut self.inner {
+            Backend::Disk(s) => py.detach(|| raise(s.end_episode())),
+            Backend::Memory(m) => raise(m.end_episode()),
+        }
     }
 
     /// Drop the open episode.
     fn abort_episode(&mut self) -> PyResult<()> {
-        raise(self.inner.abort_episode())
+        match &mut self.inner {
+            Backend::Disk(s) => raise(s.abort_episode()),
+            Backend::Memory(m) => raise(m.abort_episode()),
+        }
     }
 
     /// Drop an open episode and release the writer's lock (reading still works).
     fn close_writer(&mut self) -> PyResult<()> {
-        raise(self.inner.close_writer())
+        match &mut self.inner {
+            Backend::Disk(s) => raise(s.close_writer()),
+            Backend::Memory(m) if m.in_episode() => raise(m.abort_episode()),
+            Backend::Memory(_) => Ok(()),
+        }
     }
 
     /// Whether an episode is open.
     fn in_episode(&self) -> bool {
-        self.inner.in_episode()
+        match &self.inner {
+            Backend::Disk(s) => s.in_episode(),
+            Backend::Memory(m) => m.in_episode(),
+        }
     }
 
     /// Draw windows: returns (episodes, starts), int64 (B,) each; starts < 0 when padded.
@@ -158,7 +265,8 @@ impl PyEpisodeStore {
             pad,
             per_episode,
         };
-        let (eps, starts) = raise(draw(&self.inner.lengths(), spec, &mut Rng::new(seed)))?;
+        let lengths = self.inner.source().lengths();
+        let (eps, starts) = raise(draw(&lengths, spec, &mut Rng::new(seed)))?;
         let eps: Vec<i64> = eps.into_iter().map(|e| e as i64).collect();
         Ok((eps.into_pyarray(py), starts.into_pyarray(py)))
     }
@@ -176,7 +284,7 @@ impl PyEpisodeStore {
         mut out: PyReadwriteArray1<'_, u8>,
         mut valid: PyReadwriteArray1<'_, bool>,
     ) -> PyResult<()> {
-        if f >= self.inner.schema().fields.len() {
+        if f >= self.inner.source().schema().fields.len() {
             return Err(InvalidInputError::new_err(format!(
                 "field index {f} is out of range"
             )));
@@ -195,8 +303,8 @@ impl PyEpisodeStore {
         let valid = valid
             .as_slice_mut()
             .map_err(|_| InvalidInputError::new_err("valid must be contiguous"))?;
-        let inner = &self.inner;
-        py.detach(|| raise(gather(inner, f, &eps, &starts, length, out, valid)))
+        let src = self.inner.source();
+        py.detach(|| raise(gather(src, f, &eps, &starts, length, out, valid)))
     }
 }
 

@@ -15,8 +15,13 @@
 //! partial one visible; the next writer truncates the uncommitted tails. Readers (any number,
 //! any process) see the episodes whose records they have read and pick up new ones on
 //! `refresh`. Each extent carries a CRC-32, checked by [`store::Store::verify`].
+//!
+//! [`memory::MemoryStore`] keeps a bounded ring of episodes in RAM instead (oldest evicted
+//! first), for rollouts and deployment; both are a [`source::Source`] for the sampler.
 
 pub mod log;
+pub mod memory;
 pub mod sampler;
 pub mod schema;
+pub mod source;
 pub mod store;

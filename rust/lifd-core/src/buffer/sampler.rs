@@ -2,7 +2,7 @@
 
 use rayon::prelude::*;
 
-use super::store::Store;
+use super::source::Source;
 use crate::{Error, Result};
 
 /// A small, fast, seedable generator (`SplitMix64`): reproducible windows from a seed without a
@@ -122,8 +122,8 @@ pub fn draw(lengths: &[u64], spec: WindowSpec, rng: &mut Rng) -> Result<(Vec<u64
 /// # Errors
 /// [`Error::InvalidArgument`] for mismatched buffer sizes or an episode index out of range,
 /// [`Error::Io`] for a failed read.
-pub fn gather(
-    store: &Store,
+pub fn gather<S: Source + ?Sized>(
+    store: &S,
     f: usize,
     episodes: &[u64],
     starts: &[i64],

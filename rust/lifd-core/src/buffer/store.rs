@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 
 use super::log::{decode_all, encode, find_record_after, Extent, Record};
 use super::schema::{has_nan, Schema};
+use super::source::Source;
 use crate::{Error, Result};
 
 const SCHEMA_FILE: &str = "schema.json";
@@ -501,6 +502,20 @@ impl Store {
     #[must_use]
     pub fn in_episode(&self) -> bool {
         self.writer.as_ref().is_some_and(|w| w.open.is_some())
+    }
+}
+
+impl Source for Store {
+    fn schema(&self) -> &Schema {
+        &self.schema
+    }
+
+    fn lengths(&self) -> Vec<u64> {
+        Store::lengths(self)
+    }
+
+    fn read(&self, i: usize, f: usize, start: u64, steps: u64, out: &mut [u8]) -> Result<()> {
+        Store::read(self, i, f, start, steps, out)
     }
 }
 

@@ -1,0 +1,245 @@
+//! The in-memory store with a bounded capacity: the online memory of rollouts and deployment.
+//! When a commit would exceed the capacity, the oldest episodes are evicted first.
+
+use std::collections::VecDeque;
+
+use super::schema::{has_nan, Schema};
+use super::source::Source;
+use crate::{Error, Result};
+
+#[derive(Debug)]
+struct Episode {
+    meta: serde_json::Value,
+    steps: u64,
+    data: Vec<Vec<u8>>,
+}
+
+/// A bounded ring of episodes in RAM, with the same write and read calls as the disk store.
+#[derive(Debug)]
+pub struct MemoryStore {
+    schema: Schema,
+    capacity: usize,
+    episodes: VecDeque<Episode>,
+    evicted: u64,
+    open: Option<Episode>,
+}
+
+impl MemoryStore {
+    /// An empty store that keeps at most `capacity` committed episodes.
+    ///
+    /// # Errors
+    /// [`Error::InvalidArgument`] for a zero capacity.
+    pub fn new(schema: Schema, capacity: usize) -> Result<Self> {
+        if capacity == 0 {
+            return Err(Error::InvalidArgument(
+                "capacity must be at least one episode".into(),
+            ));
+        }
+        Ok(Self {
+            schema,
+            capacity,
+            episodes: VecDeque::new(),
+            evicted: 0,
+            open: None,
+        })
+    }
+
+    /// The most episodes kept.
+    #[must_use]
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// How many episodes were evicted so far; episode `i` here was the `evicted + i`-th
+    /// committed one.
+    #[must_use]
+    pub fn evicted(&self) -> u64 {
+        self.evicted
+    }
+
+    /// Metadata of episode `i`.
+    ///
+    /// # Errors
+    /// [`Error::InvalidArgument`] when `i` is out of range.
+    pub fn meta(&self, i: usize) -> Result<&serde_json::Value> {
+        self.get(i).map(|e| &e.meta)
+    }
+
+    fn get(&self, i: usize) -> Result<&Episode> {
+        self.episodes.get(i).ok_or_else(|| {
+            Error::InvalidArgument(format!(
+                "episode index {i} is out of range; the store holds {} episodes",
+                self.episodes.len()
+            ))
+        })
+    }
+
+    /// Starts an episode.
+    ///
+    /// # Errors
+    /// [`Error::State`] when one is already open.
+    pub fn begin_episode(&mut self, meta: serde_json::Value) -> Result<()> {
+        if self.open.is_some() {
+            return Err(Error::State(
+                "an episode is already open; end_episode() or abort_episode() first".into(),
+            ));
+        }
+        let data = vec![Vec::new(); self.schema.fields.len()];
+        self.open = Some(Episode {
+            meta,
+            steps: 0,
+            data,
+        });
+        Ok(())
+    }
+
+    /// Appends `steps` steps (see [`super::store::Store::append`]); a rejected call stores
+    /// nothing.
+    ///
+    /// # Errors
+    /// As the disk store's `append`.
+    pub fn append(&mut self, fields: &[&[u8]], steps: u64) -> Result<()> {
+        if fields.len() != self.schema.fields.len() {
+            return Err(Error::InvalidArgument(format!(
+                "got {} fields, the schema has {}",
+                fields.len(),
+                self.schema.fields.len()
+            )));
+        }
+        for (f, bytes) in self.schema.fields.iter().zip(fields) {
+            let want = steps * f.step_bytes() as u64;
+            if bytes.len() as u64 != want {
+                return Err(Error::InvalidArgument(format!(
+                    "field {:?}: {} bytes for {steps} steps, expected {want}",
+                    f.name,
+                    bytes.len()
+                )));
+            }
+            if !f.allow_nan && has_nan(f.dtype, bytes) {
+                return Err(Error::InvalidArgument(format!(
+                    "field {:?} holds NaN, which its schema forbids",
+                    f.name
+                )));
+            }
+        }
+        let open = self.open.as_mut().ok_or_else(|| {
+            Error::State("append outside an episode; call begin_episode(meta) first".into())
+        })?;
+        for (buf, bytes) in open.data.iter_mut().zip(fields) {
+            buf.extend_from_slice(bytes);
+        }
+        open.steps += steps;
+        Ok(())
+    }
+
+    /// Commits the open episode, evicting the oldest ones beyond the capacity; returns the
+    /// episode's index among those kept.
+    ///
+    /// # Errors
+    /// [`Error::State`] outside an episode or for an episode without steps.
+    pub fn end_episode(&mut self) -> Result<u64> {
+        let Some(open) = self.open.take() else {
+            return Err(Error::State("end_episode without begin_episode".into()));
+        };
+        if open.steps == 0 {
+            self.open = Some(open);
+            return Err(Error::State(
+                "the open episode has no steps; append at least one, or abort_episode()".into(),
+            ));
+        }
+        self.episodes.push_back(open);
+        while self.episodes.len() > self.capacity {
+            self.episodes.pop_front();
+            self.evicted += 1;
+        }
+        Ok(self.episodes.len() as u64 - 1)
+    }
+
+    /// Drops the open episode.
+    ///
+    /// # Errors
+    /// [`Error::State`] outside an episode.
+    pub fn abort_episode(&mut self) -> Result<()> {
+        self.open
+            .take()
+            .map(|_| ())
+            .ok_or_else(|| Error::State("abort_episode without begin_episode".into()))
+    }
+
+    /// Whether an episode is open.
+    #[must_use]
+    pub fn in_episode(&self) -> bool {
+        self.open.is_some()
+    }
+}
+
+impl Source for MemoryStore {
+    fn schema(&self) -> &Schema {
+        &self.schema
+    }
+
+    fn lengths(&self) -> Vec<u64> {
+        self.episodes.iter().map(|e| e.steps).collect()
+    }
+
+    fn read(&self, i: usize, f: usize, start: u64, steps: u64, out: &mut [u8]) -> Result<()> {
+        let e = self.get(i)?;
+        let step = self.schema.fields[f].step_bytes();
+        if start + steps > e.steps || out.len() as u64 != steps * step as u64 {
+            return Err(Error::InvalidArgument(format!(
+                "steps {start}..{} of episode {i} (length {}) into {} bytes",
+                start + steps,
+                e.steps,
+                out.len()
+            )));
+        }
+        let at = start as usize * step;
+        out.copy_from_slice(&e.data[f][at..at + out.len()]);
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::schema::{DType, Field};
+    use super::*;
+
+    fn store(capacity: usize) -> MemoryStore {
+        let f = Field {
+            name: "x".into(),
+            dtype: DType::U8,
+            shape: vec![2],
+            allow_nan: false,
+        };
+        MemoryStore::new(Schema::new(vec![f]).unwrap(), capacity).unwrap()
+    }
+
+    #[test]
+    fn the_oldest_episodes_are_evicted_first() {
+        let mut s = store(2);
+        for e in 0..5_u8 {
+            s.begin_episode(serde_json::json!({ "e": e })).unwrap();
+            s.append(&[&[e, e, e, e]], 2).unwrap();
+            s.end_episode().unwrap();
+        }
+        assert_eq!(s.lengths(), vec![2, 2]);
+        assert_eq!(s.evicted(), 3);
+        assert_eq!(s.meta(0).unwrap()["e"], 3);
+        let mut out = [0_u8; 2];
+        s.read(1, 0, 1, 1, &mut out).unwrap();
+        assert_eq!(out, [4, 4]);
+    }
+
+    #[test]
+    fn misuse_is_refused() {
+        assert!(MemoryStore::new(store(1).schema.clone(), 0).is_err());
+        let mut s = store(1);
+        assert!(matches!(s.append(&[&[1, 2]], 1), Err(Error::State(_))));
+        s.begin_episode(serde_json::json!({})).unwrap();
+        assert!(s.end_episode().is_err());
+        assert!(s.append(&[&[1]], 1).is_err());
+        s.abort_episode().unwrap();
+        assert!(s.abort_episode().is_err());
+        assert!(s.read(0, 0, 0, 1, &mut [0; 2]).is_err());
+    }
+}
