@@ -16,15 +16,29 @@ drawn uniformly over valid start steps (a window lies fully inside one episode) 
   with one fancy index per field: the practical limit.
 - ``lifd``: ``lifd.data.EpisodeStore`` on disk (append with begin/extend/end per episode, read
   with ``gather_windows``), when the package provides it; skipped with a note otherwise.
+- ``torchrl``: torchrl's replay-buffer storage on memory-mapped files
+  (``LazyMemmapStorage(max_size=steps, scratch_dir=...)``), appended through
+  ``ReplayBuffer.extend`` with one ``TensorDict`` per episode (the fields plus an ``episode`` id,
+  ``batch_size=[T_e]``). It gathers the given windows through the storage's indexing
+  (``storage[flat step indices]``, reshaped to ``(B, T, ...)``), so it is checked and timed on the
+  same windows as the others.
+- ``torchrl SliceSampler``: the same buffer's native sampling path,
+  ``ReplayBuffer(storage, sampler=SliceSampler(slice_len=T, traj_key="episode",
+  cache_values=True, truncated_key=None), batch_size=B*T).sample()`` (``truncated_key=None``:
+  with the default the sampler reads every field of the sampled steps a second time only to mark
+  slice ends). It draws its own slices, so it is timed but not checked against the numpy gather.
+  Both torchrl rows need ``torchrl`` and ``tensordict`` importable (imported lazily); they are
+  skipped with a note otherwise.
 
 Every backend gathers the same (episode, start) indices in a repetition, and every backend's
-arrays are checked bit-identical to the numpy gather once before timing. The HDF5 file and the
-store are read right after being written, so their pages are in the page cache unless
-``--drop-cache`` (root only) drops it before each on-disk timing.
+arrays are checked bit-identical to the numpy gather once before timing (except ``torchrl
+SliceSampler``, see above). The HDF5 file and the stores are read right after being written, so
+their pages are in the page cache unless ``--drop-cache`` (root only) drops it before each on-disk
+timing.
 
-Run ``python benches/python/bench_buffer.py`` (full size: about 4.2 GiB in RAM and 2 x 4.2 GiB
-on disk under ``--dir``) or ``python benches/python/bench_buffer.py --small`` (20 x 50, a few
-seconds); ``--help`` lists the options.
+Run ``python benches/python/bench_buffer.py`` (full size: about 4.2 GiB in RAM and up to
+3 x 4.2 GiB on disk under ``--dir``: HDF5, lifd, torchrl) or ``python
+benches/python/bench_buffer.py --small`` (20 x 50, a few seconds); ``--help`` lists the options.
 """
 
 from __future__ import annotations
@@ -131,6 +145,8 @@ class Backend:
 
     name = "?"
     on_disk = False
+    checked = True  # gathers the windows it is given, so verify() compares it to the source
+    optional = False  # a setup failure skips it with a note instead of failing the run
 
     def __init__(self) -> None:
         self.lengths: I64 = np.zeros(0, dtype=np.int64)
@@ -226,6 +242,7 @@ class H5pyBackend(Backend):
 class LifdBackend(Backend):
     name = "lifd"
     on_disk = True
+    optional = True
 
     def __init__(self, module: Any) -> None:
         super().__init__()
@@ -262,6 +279,115 @@ class LifdBackend(Backend):
         close = getattr(getattr(self, "reader", None), "close", None)
         if callable(close):
             close()
+
+
+class TorchrlBackend(Backend):
+    """torchrl's ``LazyMemmapStorage`` behind a ``ReplayBuffer``, windows gathered by index."""
+
+    name = "torchrl"
+    on_disk = True
+    optional = True
+
+    def __init__(self, modules: dict[str, Any], batch: int, window: int) -> None:
+        super().__init__()
+        self.m = modules
+        self.batch, self.window = batch, window
+
+    def setup(self, directory: Path, data: Data) -> None:
+        torch, td_cls, trd = self.m["torch"], self.m["TensorDict"], self.m["data"]
+        self.lengths, self.offsets = data.lengths, data.offsets
+        scratch = directory / "torchrl"
+        start = time.perf_counter()
+        self.storage = trd.LazyMemmapStorage(max_size=data.steps, scratch_dir=str(scratch))
+        self.rb = trd.ReplayBuffer(
+            storage=self.storage,
+            # cache_values: the store is static while sampling, so the episode boundaries are
+            # computed once; truncated_key=None: otherwise the sampler itself reads every field
+            # of the sampled steps once more (storage[index]) just to mark slice ends.
+            sampler=trd.SliceSampler(
+                slice_len=self.window,
+                traj_key="episode",
+                cache_values=True,
+                truncated_key=None,
+            ),
+            batch_size=self.batch * self.window,
+        )
+        for i in range(len(data.lengths)):
+            ep = data.episode(i)
+            n = int(data.lengths[i])
+            fields = {k: torch.from_numpy(v) for k, v in ep.items()}
+            fields["episode"] = torch.full((n,), i, dtype=torch.int64)
+            self.rb.extend(td_cls(fields, batch_size=[n]))
+        written = time.perf_counter()
+        fsync_tree(scratch)
+        synced = time.perf_counter()
+        self.append_steps_s = data.steps / (written - start)
+        self.append_fsync_steps_s = data.steps / (synced - start)
+        self.note = "LazyMemmapStorage, storage[flat step indices] of the given windows"
+
+    def gather(self, episodes: I64, starts: I64, window: int) -> Batch:
+        rows = (self.offsets[episodes] + starts)[:, None] + np.arange(window)
+        td = self.storage[self.m["torch"].from_numpy(rows.reshape(-1))]
+        b = len(episodes)
+        return {k: td[k].numpy().reshape(b, window, *td[k].shape[1:]) for k in NAMES}
+
+    def close(self) -> None:
+        self.__dict__.pop("rb", None)
+        self.__dict__.pop("storage", None)
+
+
+class TorchrlSliceBackend(Backend):
+    """The same buffer's native ``SliceSampler``: it draws its own slices (not checked)."""
+
+    name = "torchrl SliceSampler"
+    on_disk = True
+    checked = False
+    optional = True
+
+    def __init__(self, parent: TorchrlBackend) -> None:
+        super().__init__()
+        self.parent = parent
+
+    def setup(self, directory: Path, data: Data) -> None:
+        del directory
+        if not hasattr(self.parent, "rb"):
+            raise RuntimeError("the torchrl storage was not set up")
+        self.lengths = data.lengths
+        self.note = (
+            "rb.sample(), cache_values=True, truncated_key=None; draws its own windows: "
+            "timed, not checked; append n/a (same storage)"
+        )
+
+    def gather(self, episodes: I64, starts: I64, window: int) -> Batch:
+        b = len(episodes)
+        check(
+            (b, window) == (self.parent.batch, self.parent.window),
+            "SliceSampler: the buffer was built for another (B, T)",
+        )
+        td = self.parent.rb.sample()
+        return {k: td[k].numpy().reshape(b, window, *td[k].shape[1:]) for k in NAMES}
+
+
+def torchrl_modules() -> tuple[dict[str, Any] | None, str]:
+    """torch, tensordict and torchrl.data when they import; else a note saying why not."""
+    try:
+        import logging
+
+        import tensordict
+        import torch
+        import torchrl
+        import torchrl.data
+
+        logging.getLogger("torchrl").setLevel(logging.WARNING)  # "Initialized ..." INFO lines
+    except Exception as e:  # not installed here: skip, do not fail the other backends
+        return None, f"torchrl skipped: import failed ({type(e).__name__}: {e})"
+    return {
+        "torch": torch,
+        "TensorDict": tensordict.TensorDict,
+        "data": torchrl.data,
+        "versions": f"torchrl {torchrl.__version__}, tensordict {tensordict.__version__}, "
+        f"torch {torch.__version__} ({torch.get_num_threads()} threads)",
+    }, ""
 
 
 def lifd_backend() -> tuple[Backend | None, str]:
@@ -327,7 +453,7 @@ def machine() -> str:
     )
 
 
-def versions() -> str:
+def versions(torchrl: dict[str, Any] | None) -> str:
     parts = [
         f"python {platform.python_version()}",
         f"numpy {np.__version__}",
@@ -340,6 +466,8 @@ def versions() -> str:
         parts.append(f"lifd {getattr(lifd, '__version__', '?')}")
     except Exception as e:
         parts.append(f"lifd not importable ({type(e).__name__})")
+    if torchrl is not None:
+        parts.append(torchrl["versions"])
     return ", ".join(parts)
 
 
@@ -364,6 +492,8 @@ def verify(backends: list[Backend], data: Data, window: int, batch: int, seed: i
         for name in NAMES
     }
     for b in backends:
+        if not b.checked:
+            continue
         got = b.gather(episodes, starts, window)
         check(sorted(got) == sorted(NAMES), f"{b.name}: fields {sorted(got)}")
         for name in NAMES:
@@ -419,13 +549,17 @@ def main() -> None:
     if args.small:
         args.episodes, args.steps = 20, 50
 
-    print(machine())
-    print(versions())
-
     ours, skip_note = lifd_backend()
+    trl, trl_note = torchrl_modules()
+    print(machine())
+    print(versions(trl))
+
     backends: list[Backend] = [H5pyBackend(args.h5_layout), NumpyBackend()]
     if ours is not None:
         backends.append(ours)
+    if trl is not None:
+        trl_backend = TorchrlBackend(trl, args.batch, args.window)
+        backends += [trl_backend, TorchrlSliceBackend(trl_backend)]
 
     parent = args.dir
     if parent is not None:
@@ -450,30 +584,34 @@ def main() -> None:
             f"MiB per batch), uniform over valid starts, {args.batches} batches per repetition, "
             f"best of {args.repeat}"
         )
-        if skip_note:
-            print(skip_note)
+        for note in (skip_note, trl_note):
+            if note:
+                print(note)
 
         ready: list[Backend] = []
         for b in backends:
             try:
                 b.setup(workdir, data)
             except Exception as e:
-                if b is not ours:
+                if not b.optional:
                     raise
-                print(f"lifd skipped: setup failed ({type(e).__name__}: {e})")
+                print(f"{b.name} skipped: setup failed ({type(e).__name__}: {e})")
                 b.close()
                 continue
             ready.append(b)
 
         verify(ready, data, args.window, args.batch, args.seed)
-        print(f"checked: {', '.join(b.name for b in ready)} return identical windows")
+        print(
+            f"checked: {', '.join(b.name for b in ready if b.checked)} return identical windows"
+            + "".join(f"; {b.name}: not checked (draws its own)" for b in ready if not b.checked)
+        )
 
         if args.drop_cache:
             print(f"page cache: --drop-cache: {drop_caches()} before every on-disk timing")
         else:
             print(
-                "page cache: WARM - the HDF5 file and the store were just written and are read "
-                "from the page cache (pass --drop-cache as root for cold reads)"
+                "page cache: WARM - the HDF5 file and the stores were just written and are "
+                "read from the page cache (pass --drop-cache as root for cold reads)"
             )
 
         best = {b.name: float("inf") for b in ready}
@@ -495,8 +633,9 @@ def main() -> None:
 
         n_windows = args.batches * args.batch
         rate = {name: n_windows / t for name, t in best.items()}
+        w = max(8, *(len(b.name) + 1 for b in ready))
         header = (
-            f"{'backend':<8}{'append steps/s':>16}{'+fsync':>10}{'MiB/s':>8}"
+            f"{'backend':<{w}}{'append steps/s':>16}{'+fsync':>10}{'MiB/s':>8}"
             f"{'windows/s':>11}{'GiB/s':>8}{'vs h5py':>9}{'vs numpy':>10}  notes"
         )
         print()
@@ -507,7 +646,7 @@ def main() -> None:
             r = rate[b.name]
             mib = None if b.append_steps_s is None else b.append_steps_s * step_bytes / 2**20
             print(
-                f"{b.name:<8}{fmt(b.append_steps_s):>16}{fmt(b.append_fsync_steps_s):>10}"
+                f"{b.name:<{w}}{fmt(b.append_steps_s):>16}{fmt(b.append_fsync_steps_s):>10}"
                 f"{fmt(mib):>8}{r:>11,.0f}{r * window_bytes / 2**30:>8.2f}"
                 f"{r / rate['h5py']:>8.2f}x{r / rate['numpy']:>9.2f}x  {b.note}"
             )

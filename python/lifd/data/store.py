@@ -371,6 +371,10 @@ class EpisodeStore:
         """
         if not 0 <= seed < 2**64:
             raise InvalidInputError(f"seed must be in [0, 2**64), got {seed}")
+        if batch <= 0 or length <= 0:
+            raise InvalidInputError(
+                f"batch ({batch}) and window length ({length}) must both be positive"
+            )
         episodes, starts = self._core.draw(batch, length, pad, per_episode, seed)
         return self.gather_windows(episodes, starts, length, fields)
 
@@ -400,12 +404,20 @@ class EpisodeStore:
             raise InvalidInputError(f"window length must be positive, got {length}")
         names = [f.name for f in self.fields] if fields is None else list(fields)
         b = eps.shape[0]
+        lengths = self.lengths
+        bad = eps[(eps < 0) | (eps >= len(lengths))]
+        if bad.size:
+            raise InvalidInputError(
+                f"episode index {bad[0]} is out of range; the store has {len(lengths)} episodes"
+            )
+        # Which steps exist does not depend on the field: (B, T) from starts and lengths.
+        t = sts[:, None] + np.arange(length)[None, :]
+        valid = (t >= 0) & (t < lengths[eps][:, None]) if b else np.zeros((0, length), np.bool_)
         data: dict[str, NDArray[Any]] = {}
-        valid = np.zeros((b, length), dtype=np.bool_)
+        flags = np.empty((b, length), dtype=np.bool_)
         for name in names:
             f = self._field(name)
             out = np.empty((b, length, *f.shape), dtype=f.numpy_dtype)
-            flags = np.empty((b, length), dtype=np.bool_)
             self._core.gather(
                 self._index[name],
                 eps,
@@ -415,7 +427,6 @@ class EpisodeStore:
                 flags.reshape(-1),
             )
             data[name] = out
-            valid = flags
         return Windows(data=data, valid=valid, episode=eps, start=sts)
 
     # --- writing -------------------------------------------------------------------------

@@ -8,6 +8,7 @@
 
 pub mod buffer;
 pub mod error;
+pub mod pool;
 pub mod sci;
 
 pub use error::{Error, Result};

@@ -146,6 +146,18 @@ pub fn gather<S: Source + ?Sized>(
             valid.len()
         )));
     }
+    crate::pool::install(|| gather_windows(store, f, (episodes, starts), t, step, out, valid))
+}
+
+fn gather_windows<S: Source + ?Sized>(
+    store: &S,
+    f: usize,
+    (episodes, starts): (&[u64], &[i64]),
+    t: usize,
+    step: usize,
+    out: &mut [u8],
+    valid: &mut [bool],
+) -> Result<()> {
     let lengths = store.lengths();
     out.par_chunks_mut(t * step)
         .zip(valid.par_chunks_mut(t))

@@ -185,22 +185,24 @@ pub fn matched_cosine<T: Float>(
     } else {
         ("generated", "teacher")
     };
-    let results: Vec<Result<(f64, bool, Vec<usize>)>> = (0..b * h)
-        .into_par_iter()
-        .map_init(Scratch::<T>::new, |sc, k| {
-            let (e, t) = (k / h, k % h);
-            let g = generated.slice(s![e, t, .., ..]);
-            let s_ = teacher.slice(s![e, t, .., ..]);
-            let (rows, cols) = if teacher_rows { (s_, g) } else { (g, s_) };
-            let (c, shortcut) = match_step(rows, cols, names, (e, t), sc)?;
-            let assignment = if permutation {
-                sc.assignment.clone()
-            } else {
-                Vec::new()
-            };
-            Ok((c, shortcut, assignment))
-        })
-        .collect();
+    let results: Vec<Result<(f64, bool, Vec<usize>)>> = crate::pool::install(|| {
+        (0..b * h)
+            .into_par_iter()
+            .map_init(Scratch::<T>::new, |sc, k| {
+                let (e, t) = (k / h, k % h);
+                let g = generated.slice(s![e, t, .., ..]);
+                let s_ = teacher.slice(s![e, t, .., ..]);
+                let (rows, cols) = if teacher_rows { (s_, g) } else { (g, s_) };
+                let (c, shortcut) = match_step(rows, cols, names, (e, t), sc)?;
+                let assignment = if permutation {
+                    sc.assignment.clone()
+                } else {
+                    Vec::new()
+                };
+                Ok((c, shortcut, assignment))
+            })
+            .collect()
+    });
 
     let mut c = Array2::zeros((b, h));
     let mut perm = permutation.then(|| Array3::from_elem((b, h, mt), -1_i64));
