@@ -63,8 +63,6 @@ class _LazyStore:
 
     def _reset(self, path: str) -> None:
         self.path = path
-        # The process that built (or unpickled) this object; any other one was forked from it.
-        self._home_pid = os.getpid()
         self._pid = -1
         self._store: EpisodeStore | None = None
         self._arrays: OrderedDict[int, dict[str, NDArray[Any]]] = OrderedDict()
@@ -74,11 +72,6 @@ class _LazyStore:
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self._reset(state["path"])
-
-    @property
-    def forked(self) -> bool:
-        """Whether this process was forked from the one that owns this object."""
-        return os.getpid() != self._home_pid
 
     def get(self) -> EpisodeStore:
         """This process's handle, opened now if needed."""
