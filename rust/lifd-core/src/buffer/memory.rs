@@ -3,7 +3,7 @@
 
 use std::collections::VecDeque;
 
-use super::schema::{has_nan, Schema};
+use super::schema::Schema;
 use super::source::Source;
 use crate::{Error, Result};
 
@@ -99,29 +99,7 @@ impl MemoryStore {
     /// # Errors
     /// As the disk store's `append`.
     pub fn append(&mut self, fields: &[&[u8]], steps: u64) -> Result<()> {
-        if fields.len() != self.schema.fields.len() {
-            return Err(Error::InvalidArgument(format!(
-                "got {} fields, the schema has {}",
-                fields.len(),
-                self.schema.fields.len()
-            )));
-        }
-        for (f, bytes) in self.schema.fields.iter().zip(fields) {
-            let want = steps * f.step_bytes() as u64;
-            if bytes.len() as u64 != want {
-                return Err(Error::InvalidArgument(format!(
-                    "field {:?}: {} bytes for {steps} steps, expected {want}",
-                    f.name,
-                    bytes.len()
-                )));
-            }
-            if !f.allow_nan && has_nan(f.dtype, bytes) {
-                return Err(Error::InvalidArgument(format!(
-                    "field {:?} holds NaN, which its schema forbids",
-                    f.name
-                )));
-            }
-        }
+        self.schema.check_steps(fields, steps)?;
         let open = self.open.as_mut().ok_or_else(|| {
             Error::State("append outside an episode; call begin_episode(meta) first".into())
         })?;

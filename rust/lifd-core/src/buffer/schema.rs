@@ -174,6 +174,40 @@ impl Schema {
     }
 }
 
+impl Schema {
+    /// Checks `steps` steps given as one byte run per field: the field count, each run's
+    /// length and NaN where a field forbids it.
+    ///
+    /// # Errors
+    /// [`Error::InvalidArgument`] naming the field.
+    pub fn check_steps(&self, fields: &[&[u8]], steps: u64) -> Result<()> {
+        if fields.len() != self.fields.len() {
+            return Err(Error::InvalidArgument(format!(
+                "got {} fields, the schema has {}",
+                fields.len(),
+                self.fields.len()
+            )));
+        }
+        for (f, bytes) in self.fields.iter().zip(fields) {
+            let want = steps * f.step_bytes() as u64;
+            if bytes.len() as u64 != want {
+                return Err(Error::InvalidArgument(format!(
+                    "field {:?}: {} bytes for {steps} steps, expected {want}",
+                    f.name,
+                    bytes.len()
+                )));
+            }
+            if !f.allow_nan && has_nan(f.dtype, bytes) {
+                return Err(Error::InvalidArgument(format!(
+                    "field {:?} holds NaN, which its schema forbids",
+                    f.name
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Whether `bytes`, holding elements of `dtype`, contain a NaN.
 #[must_use]
 pub fn has_nan(dtype: DType, bytes: &[u8]) -> bool {

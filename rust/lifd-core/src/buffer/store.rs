@@ -6,7 +6,7 @@ use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 
 use super::log::{decode_all, encode, find_record_after, Extent, Record};
-use super::schema::{has_nan, Schema};
+use super::schema::Schema;
 use super::source::Source;
 use crate::{Error, Result};
 
@@ -361,30 +361,7 @@ impl Store {
     /// [`Error::State`] outside an episode, [`Error::InvalidArgument`] for a wrong field count,
     /// byte length or a NaN in a field that forbids it, [`Error::Io`] for a failed write.
     pub fn append(&mut self, fields: &[&[u8]], steps: u64) -> Result<()> {
-        let schema = &self.schema;
-        if fields.len() != schema.fields.len() {
-            return Err(Error::InvalidArgument(format!(
-                "got {} fields, the schema has {}",
-                fields.len(),
-                schema.fields.len()
-            )));
-        }
-        for (f, bytes) in schema.fields.iter().zip(fields) {
-            let want = steps * f.step_bytes() as u64;
-            if bytes.len() as u64 != want {
-                return Err(Error::InvalidArgument(format!(
-                    "field {:?}: {} bytes for {steps} steps, expected {want}",
-                    f.name,
-                    bytes.len()
-                )));
-            }
-            if !f.allow_nan && has_nan(f.dtype, bytes) {
-                return Err(Error::InvalidArgument(format!(
-                    "field {:?} holds NaN, which its schema forbids",
-                    f.name
-                )));
-            }
-        }
+        self.schema.check_steps(fields, steps)?;
         let dir = self.dir.clone();
         let names: Vec<String> = self.schema.fields.iter().map(|f| f.name.clone()).collect();
         let w = self.writer()?;
