@@ -1581,9 +1581,9 @@ def test_reading_a_truncated_episode_raises_a_store_error(tmp_path: Path) -> Non
         reader.episode(2)["y"]
 
 
-def test_a_flipped_byte_in_the_last_commit_drops_that_episode(tmp_path: Path) -> None:
+def test_a_flipped_byte_in_the_last_commit_hides_it_and_blocks_writers(tmp_path: Path) -> None:
     path = tmp_path / "s"
-    eps = corrupt_store(path)
+    corrupt_store(path)
     frames = log_frames(path)
     assert len(frames) == 3
     last_at, last_len = frames[-1]
@@ -1600,25 +1600,13 @@ def test_a_flipped_byte_in_the_last_commit_drops_that_episode(tmp_path: Path) ->
     del old_reader
     gc.collect()
 
-    # A writer cuts the log after the last intact record and the segments after its extents.
-    writer = EpisodeStore.open(path, writable=True)
-    assert len(writer) == 2
-    sizes = file_sizes(path)
-    assert sizes["commits.log"] == last_at
-    assert sizes["x.seg"] == 10 * step_bytes(CORRUPT_FIELDS[0])
-    assert sizes["y.seg"] == 10 * 8
-    new = make_episode(CORRUPT_FIELDS, 3, seed=77)
-    assert write_episode(writer, new, {"i": "new"}) == 2
-    assert reader.refresh() == 3
-    fresh = EpisodeStore.open(path)
-    for r in (reader, fresh):
-        np.testing.assert_array_equal(r.lengths, [4, 6, 3])
-        assert r.meta(2) == {"i": "new"}
-        for f in CORRUPT_FIELDS:
-            assert same_bytes(r.episode(0)[f.name], eps[0][f.name])
-            assert same_bytes(r.episode(2)[f.name], new[f.name])
-        r.verify()
-    assert len(log_frames(path)) == 3
+    # A whole record that fails its checks is damage, not an interrupted append: a writer
+    # refuses to cut it (that would delete a committed episode) and nothing on disk changes.
+    before = file_sizes(path)
+    with pytest.raises(CorruptDataError, match=r"commits\.log.*damaged record"):
+        EpisodeStore.open(path, writable=True)
+    assert file_sizes(path) == before
+    assert len(EpisodeStore.open(path)) == 2
 
 
 @pytest.mark.parametrize(

@@ -65,6 +65,29 @@ pub fn decode_all(bytes: &[u8]) -> (Vec<Record>, usize) {
     (records, at)
 }
 
+/// Whether `tail`, the bytes after the last intact record, is what an interrupted append leaves:
+/// nothing, zeros, or the start of one frame cut short. A complete frame that fails its checks, or
+/// bytes that do not start a frame, are damage instead.
+#[must_use]
+pub fn tail_is_torn(tail: &[u8]) -> bool {
+    // Zeros carry nothing (a file grown but not yet written when the machine stopped).
+    if tail.iter().all(|&b| b == 0) {
+        return true;
+    }
+    if tail.len() < HEADER {
+        return tail
+            .iter()
+            .zip(MAGIC.iter().chain(&[0; 4]))
+            .take(4)
+            .all(|(a, b)| a == b);
+    }
+    if &tail[..4] != MAGIC {
+        return false;
+    }
+    let len = u32::from_le_bytes([tail[4], tail[5], tail[6], tail[7]]) as usize;
+    tail.len() < HEADER + len + TRAILER
+}
+
 /// The position of the first intact record that starts after byte `from` (a record following
 /// damage, as opposed to a torn tail), if any.
 #[must_use]
@@ -162,6 +185,21 @@ mod tests {
         assert_eq!(find_record_after(&log, used), Some(third));
         let torn = &log[..third - 3];
         assert_eq!(find_record_after(torn, decode_all(torn).1), None);
+    }
+
+    #[test]
+    fn torn_tails_are_told_apart_from_damaged_ones() {
+        let frame = encode(&record(4));
+        for cut in 0..frame.len() {
+            assert!(tail_is_torn(&frame[..cut]), "cut at {cut}");
+        }
+        let mut bad = frame.clone();
+        bad[10] ^= 1;
+        assert!(
+            !tail_is_torn(&bad),
+            "a whole frame with a bad checksum is damage"
+        );
+        assert!(!tail_is_torn(b"garbage!"));
     }
 
     #[test]

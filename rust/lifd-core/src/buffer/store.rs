@@ -5,7 +5,7 @@ use std::io::{BufWriter, Read, Seek, SeekFrom, Write};
 use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 
-use super::log::{decode_all, encode, find_record_after, Extent, Record};
+use super::log::{decode_all, encode, find_record_after, tail_is_torn, Extent, Record};
 use super::schema::Schema;
 use super::source::Source;
 use crate::{Error, Result};
@@ -156,6 +156,20 @@ impl Store {
         let log_path = self.dir.join(LOG_FILE);
         let bytes = fs::read(&log_path).map_err(io(&log_path, "reading the commit log"))?;
         let (records, used) = decode_all(&bytes);
+        if !tail_is_torn(&bytes[used..]) && find_record_after(&bytes, used).is_none() {
+            // A whole record that fails its checks is damage, not an interrupted append.
+            return Err(Error::Corrupt {
+                episode: records.len() as u64,
+                field: LOG_FILE.into(),
+                detail: format!(
+                    "the commit log's last {} bytes are a damaged record, not an interrupted \
+                     append; refusing to truncate it (open read-only to read the {} intact \
+                     episodes)",
+                    bytes.len() - used,
+                    records.len()
+                ),
+            });
+        }
         if let Some(at) = find_record_after(&bytes, used) {
             // Not a torn tail: intact commits follow the damage. Cutting here would delete them.
             return Err(Error::Corrupt {
@@ -187,6 +201,18 @@ impl Store {
                 .write(true)
                 .open(&p)
                 .map_err(io(&p, "opening"))?;
+            let have = seg.metadata().map_err(io(&p, "reading the size"))?.len();
+            if have < end {
+                // Committed bytes are missing: growing the file would hide that behind zeros.
+                return Err(Error::Corrupt {
+                    episode: records.len().saturating_sub(1) as u64,
+                    field: f.name.clone(),
+                    detail: format!(
+                        "the segment holds {have} bytes but the commits need {end}; it was \
+                         truncated (open read-only to read the intact episodes)"
+                    ),
+                });
+            }
             seg.set_len(end)
                 .map_err(io(&p, "truncating an uncommitted tail"))?;
             seg.seek(SeekFrom::Start(end)).map_err(io(&p, "seeking"))?;
@@ -631,6 +657,32 @@ mod tests {
                 detail: "checksum mismatch: the stored bytes changed after commit".into()
             }
         );
+    }
+
+    #[test]
+    fn a_truncated_segment_is_reported_not_regrown() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s");
+        let mut w = Store::create(&path, schema()).unwrap();
+        w.begin_episode(serde_json::json!({})).unwrap();
+        let (rgb, a) = step(3);
+        w.append(&[&rgb, &a], 1).unwrap();
+        w.end_episode().unwrap();
+        drop(w);
+        let seg = path.join("rgb.seg");
+        OpenOptions::new()
+            .write(true)
+            .open(&seg)
+            .unwrap()
+            .set_len(5)
+            .unwrap();
+        let err = Store::open(&path, true).unwrap_err();
+        assert!(
+            matches!(err, Error::Corrupt { ref field, .. } if field == "rgb"),
+            "{err}"
+        );
+        assert_eq!(fs::metadata(&seg).unwrap().len(), 5);
+        assert!(Store::open(&path, false).unwrap().verify(0).is_err());
     }
 
     #[test]
