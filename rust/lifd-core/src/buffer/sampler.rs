@@ -146,7 +146,7 @@ pub fn gather<S: Source + ?Sized>(
             valid.len()
         )));
     }
-    crate::pool::install(|| gather_windows(store, f, (episodes, starts), t, step, out, valid))
+    crate::pool::install_io(|| gather_windows(store, f, (episodes, starts), t, step, out, valid))
 }
 
 fn gather_windows<S: Source + ?Sized>(
