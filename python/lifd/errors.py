@@ -15,6 +15,7 @@ standard exceptions keeps working. The native core (``lifd._core``) raises these
     │   └── ConfigError                     an unknown, mistyped or out-of-range config field
     ├── InvalidDtypeError (TypeError)       an array of the wrong dtype
     ├── InfeasibleAssignmentError (ValueError)  no finite-cost assignment exists
+    ├── CheckpointError (ValueError)        weights that do not fit the model they are loaded into
     └── StoreError                          the episode store
         ├── StoreIOError (OSError)          a store file cannot be read or written
         ├── CorruptDataError                stored bytes fail their checksum
@@ -25,6 +26,7 @@ standard exceptions keeps working. The native core (``lifd._core``) raises these
 from __future__ import annotations
 
 __all__ = [
+    "CheckpointError",
     "ConfigError",
     "CorruptDataError",
     "InfeasibleAssignmentError",
@@ -100,3 +102,7 @@ class StoreStateError(StoreError):
 
 class SchemaMismatchError(StoreError, ValueError):
     """A store opened with a schema other than the one it was created with."""
+
+
+class CheckpointError(LifdError, ValueError):
+    """Weights that do not fit their model (missing, unexpected, mis-shaped keys) or unsafe."""

@@ -13,6 +13,7 @@ import lifd
 import lifd.errors
 from lifd import _core, sci
 from lifd.errors import (
+    CheckpointError,
     ConfigError,
     CorruptDataError,
     InfeasibleAssignmentError,
@@ -30,6 +31,7 @@ from lifd.errors import (
 )
 
 ALL = (
+    CheckpointError,
     ConfigError,
     CorruptDataError,
     InfeasibleAssignmentError,
@@ -102,6 +104,7 @@ def test_infeasible_is_a_value_error_but_not_invalid_input():
         (ConfigError, (InvalidInputError,)),
         (InvalidDtypeError, (LifdError, TypeError)),
         (InfeasibleAssignmentError, (LifdError, ValueError)),
+        (CheckpointError, (LifdError, ValueError)),
         (UnknownFieldError, (InvalidInputError, KeyError)),
         (StoreError, (LifdError,)),
         (StoreIOError, (StoreError, OSError)),

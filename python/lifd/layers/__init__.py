@@ -1,0 +1,1 @@
+"""Building blocks shared by the neural stages: attention with RoPE, MLPs, LoRA adapters."""
