@@ -10,7 +10,7 @@ import torch
 from safetensors.torch import save_file
 from torch import nn
 
-from lifd.errors import ConfigError, InvalidInputError
+from lifd.errors import CheckpointError, ConfigError, InvalidInputError
 from lifd.layers.lora import LoRA, LoRAConfig, read_lora_config
 
 DIM = 8
@@ -268,7 +268,7 @@ def test_load_wrong_shapes_and_keys(tmp_path):
     bad["aggregator.extra.lora_A"] = torch.zeros(2, 2)
     path = tmp_path / "bad.safetensors"
     save_file(bad, str(path), metadata=meta)
-    with pytest.raises(InvalidInputError) as info:
+    with pytest.raises(CheckpointError) as info:
         lora.load(path)
     msg = str(info.value)
     assert "mis-shaped keys: aggregator.frame_blocks.0.attn.qkv.lora_A (file [3, 8]" in msg
@@ -283,16 +283,16 @@ def test_load_rejects_other_files_and_alpha(tmp_path):
     lora = LoRA(make(), config())
     plain = tmp_path / "plain.safetensors"
     save_file(dict(lora.adapter_state()), str(plain))
-    with pytest.raises(InvalidInputError, match="not a lifd LoRA file"):
+    with pytest.raises(CheckpointError, match="not a lifd LoRA file"):
         lora.load(plain)
     other_alpha = tmp_path / "alpha.safetensors"
     meta = {**lora.metadata(), "alpha": "8.0"}
     save_file(dict(lora.adapter_state()), str(other_alpha), metadata=meta)
-    with pytest.raises(InvalidInputError, match="alpha"):
+    with pytest.raises(CheckpointError, match="alpha"):
         lora.load(other_alpha)
     junk = tmp_path / "junk.bin"
     junk.write_bytes(b"abc")
-    with pytest.raises(InvalidInputError, match="not a safetensors file"):
+    with pytest.raises(CheckpointError, match="not a safetensors file"):
         lora.load(junk)
 
 

@@ -39,7 +39,7 @@ import torch.nn.functional as F  # noqa: N812
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from lifd.errors import ConfigError, InvalidInputError
+from lifd.errors import CheckpointError, ConfigError, InvalidInputError
 
 __all__ = [
     "DEFAULT_TARGETS",
@@ -442,8 +442,9 @@ class LoRA(nn.Module):
         (rank is checked by the shapes). Values are cast to the parameters' dtype and device.
 
         Raises:
-            InvalidInputError: not an adapter file, a different alpha, or keys that do not fit;
+            CheckpointError: not an adapter file, a different alpha, or keys that do not fit;
                 the message lists the missing, unexpected and mis-shaped keys.
+            InvalidInputError: the adapters are merged or removed.
         """
         self._check_attached("load adapters")
         if self._merged:
@@ -452,7 +453,7 @@ class LoRA(nn.Module):
         meta, shapes = _read_header(path)
         file_alpha = meta.get("alpha")
         if file_alpha is not None and float(file_alpha) != float(self.config.alpha):
-            raise InvalidInputError(
+            raise CheckpointError(
                 f"LoRA file {path!r} was trained with alpha={file_alpha}, these adapters use "
                 f"alpha={self.config.alpha!r}"
             )
@@ -511,7 +512,7 @@ def read_lora_config(path: str | os.PathLike[str]) -> LoRAConfig:
     """The :class:`LoRAConfig` recorded in an adapter file's metadata.
 
     Raises:
-        InvalidInputError: the file is not a lifd adapter file or its metadata is incomplete.
+        CheckpointError: the file is not a lifd adapter file or its metadata is incomplete.
     """
     path = os.fspath(path)
     meta, _ = _read_header(path)
@@ -525,7 +526,7 @@ def read_lora_config(path: str | os.PathLike[str]) -> LoRAConfig:
             dropout=float(meta.get("dropout", "0.0")),
         )
     except (KeyError, ValueError, TypeError) as exc:
-        raise InvalidInputError(f"LoRA file {path!r} has incomplete metadata: {exc}") from exc
+        raise CheckpointError(f"LoRA file {path!r} has incomplete metadata: {exc}") from exc
 
 
 def _read_header(path: str) -> tuple[dict[str, str], dict[str, tuple[int, ...]]]:
@@ -537,24 +538,26 @@ def _read_header(path: str) -> tuple[dict[str, str], dict[str, tuple[int, ...]]]
     with open(path, "rb") as f:
         head = f.read(8)
         if len(head) != 8:
-            raise InvalidInputError(f"{path!r} is not a safetensors file (too short)")
+            raise CheckpointError(f"{path!r} is not a safetensors file (too short)")
         (size,) = struct.unpack("<Q", head)
         if size > _MAX_HEADER_BYTES:
-            raise InvalidInputError(f"{path!r} is not a safetensors file (header of {size} B)")
+            raise CheckpointError(f"{path!r} is not a safetensors file (header of {size} B)")
         raw = f.read(size)
     try:
         header = json.loads(raw)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InvalidInputError(f"{path!r} is not a safetensors file: {exc}") from exc
+        raise CheckpointError(f"{path!r} is not a safetensors file: {exc}") from exc
     if not isinstance(header, dict):
-        raise InvalidInputError(f"{path!r} is not a safetensors file (header is not a table)")
+        raise CheckpointError(f"{path!r} is not a safetensors file (header is not a table)")
     meta = header.pop("__metadata__", None) or {}
-    if meta.get("format") != _FORMAT:
-        raise InvalidInputError(
-            f"{path!r} is not a lifd LoRA file (metadata format {meta.get('format')!r}, "
-            f"expected {_FORMAT!r})"
+    if not isinstance(meta, dict) or meta.get("format") != _FORMAT:
+        raise CheckpointError(
+            f"{path!r} is not a lifd LoRA file (its metadata has no format {_FORMAT!r})"
         )
-    shapes = {str(k): tuple(int(n) for n in v["shape"]) for k, v in header.items()}
+    try:
+        shapes = {str(k): tuple(int(n) for n in v["shape"]) for k, v in header.items()}
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path!r} has a malformed safetensors header: {exc!r}") from exc
     return {str(k): str(v) for k, v in meta.items()}, shapes
 
 
@@ -586,6 +589,6 @@ def _check_keys(
     if misshaped:
         parts.append(f"mis-shaped keys: {_listed(misshaped)}")
     if parts:
-        raise InvalidInputError(
+        raise CheckpointError(
             f"LoRA file {path!r} does not fit these adapters; " + "; ".join(parts)
         )
