@@ -258,6 +258,9 @@ class EncoderConfig(ConfigSection):
     lora_rank: int = 8
     lora_alpha: float = 16.0
     lora_dropout: float = 0.0
+    # Module-name suffixes inside ``aggregator`` (patch embedding and frame/global blocks) that
+    # get adapters: the attention and MLP projections.
+    lora_targets: tuple[str, ...] = ("attn.qkv", "attn.proj", "mlp.fc1", "mlp.fc2")
     # d: LST width after the linear projection of the final patch tokens (DESIGN: 256). Every
     # later stage (teacher, memory, DiT, slots) works at this width.
     lst_dim: int = 256
@@ -312,6 +315,11 @@ class EncoderConfig(ConfigSection):
             f"must be divisible by encoder.num_heads ({self.num_heads})",
         )
         self._require(0.0 <= self.lora_dropout < 1.0, "lora_dropout", "must be in [0, 1)")
+        self._require(
+            bool(self.lora_targets) and all(t.strip(".") == t and t for t in self.lora_targets),
+            "lora_targets",
+            "must list non-empty module-name suffixes such as 'attn.qkv'",
+        )
         self._require(len(self.dpt_out_channels) == 4, "dpt_out_channels", "must hold 4 values")
         self._require(
             all(c > 0 for c in self.dpt_out_channels), "dpt_out_channels", "must all be > 0"

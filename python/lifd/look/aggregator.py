@@ -181,9 +181,20 @@ class Aggregator(nn.Module):
         self.global_blocks = nn.ModuleList(block() for _ in range(depth))
         self.camera_token = nn.Parameter(torch.randn(1, 2, 1, dim) * 1e-6)
         self.register_token = nn.Parameter(torch.randn(1, 2, num_register_tokens, dim) * 1e-6)
-        # Not in the checkpoint (persistent=False), so strict loading of official weights works.
-        self.register_buffer("mean", torch.tensor(_MEAN).reshape(1, 1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(_STD).reshape(1, 1, 3, 1, 1), persistent=False)
+        self.reset_buffers()
+
+    def reset_buffers(self) -> None:
+        """(Re)create the ImageNet mean/std buffers, e.g. after building on the meta device.
+
+        They are not in the checkpoint (``persistent=False``), so official weights load
+        strictly, and a model materialised from a checkpoint must rebuild them.
+        """
+        device = self.camera_token.device
+        if device.type == "meta":
+            device = torch.device("cpu")
+        for name, values in (("mean", _MEAN), ("std", _STD)):
+            table = torch.tensor(values, device=device).reshape(1, 1, 3, 1, 1)
+            self.register_buffer(name, table, persistent=False)
 
     def _special_tokens(self, b: int, s: int, dtype: torch.dtype) -> Tensor:
         """(B*S, 1+R, C): slot 0 for the first frame of each sequence, slot 1 for the rest."""

@@ -405,14 +405,21 @@ class Tracker(nn.Module):
         self.vis_predictor = nn.Sequential(nn.Linear(latent_dim, 1))
         self.conf_predictor = nn.Sequential(nn.Linear(latent_dim, 1)) if predict_conf else None
 
+        self.reset_buffers()
+        nn.init.normal_(self.query_ref_token)
+
+    def reset_buffers(self) -> None:
+        """(Re)build the window-offset table (not in the checkpoint), e.g. after a meta build."""
         # Window offsets, index k = a * window + b with x offset a - r (the slow index) and
         # y offset b - r; the flattening order is part of what corr_mlp was trained on.
-        steps = torch.arange(-corr_radius, corr_radius + 1, dtype=torch.float32)
+        device = self.query_ref_token.device
+        device = torch.device("cpu") if device.type == "meta" else device
+        r = self.corr_radius
+        steps = torch.arange(-r, r + 1, dtype=torch.float32, device=device)
         off_x, off_y = torch.meshgrid(steps, steps, indexing="ij")
         self.register_buffer(
             "_window", torch.stack([off_x, off_y], dim=-1).reshape(-1, 2), persistent=False
         )
-        nn.init.normal_(self.query_ref_token)
 
     def forward(
         self, query_points: Tensor, fmaps: Tensor, iters: int = 4
