@@ -61,7 +61,8 @@ impl PyEpisodeStore {
     ///
     /// Args:
     ///     path: directory of the store.
-    ///     schema_json: {"version": 1, "fields": [{"name", "dtype", "shape", "allow_nan"}]}.
+    ///     schema_json: {"version": 1 or 2, "fields": [{"name", "dtype", "shape", "allow_nan",
+    ///         "compression" (optional: "lz4")}]}; the version is recomputed from the fields.
     #[staticmethod]
     fn create(py: Python<'_>, path: PathBuf, schema_json: &str) -> PyResult<Self> {
         let schema: Schema = serde_json::from_str(schema_json).map_err(json_error("schema"))?;
@@ -106,22 +107,33 @@ impl PyEpisodeStore {
         }
     }
 
-    /// Copy all of field f of episode i into out (flat uint8).
+    /// Copy steps start.. of field f of episode i into out (flat uint8, a whole number of
+    /// steps); compressed fields are checked and decoded on the way.
+    #[pyo3(signature = (i, f, out, start = 0))]
     fn read(
         &self,
         py: Python<'_>,
         i: usize,
         f: usize,
         mut out: PyReadwriteArray1<'_, u8>,
+        start: u64,
     ) -> PyResult<()> {
         let src = self.inner.source();
-        let steps = *src.lengths().get(i).ok_or_else(|| {
-            InvalidInputError::new_err(format!("episode index {i} is out of range"))
+        let field = src.schema().fields.get(f).ok_or_else(|| {
+            InvalidInputError::new_err(format!("field index {f} is out of range"))
         })?;
+        let step = field.step_bytes();
         let out = out
             .as_slice_mut()
             .map_err(|_| InvalidInputError::new_err("out must be contiguous"))?;
-        py.detach(|| raise(src.read(i, f, 0, steps, out)))
+        if out.len() % step != 0 {
+            return Err(InvalidInputError::new_err(format!(
+                "out holds {} bytes, not a whole number of {step}-byte steps",
+                out.len()
+            )));
+        }
+        let steps = (out.len() / step) as u64;
+        py.detach(|| raise(src.read(i, f, start, steps, out)))
     }
 
     /// The schema as JSON.

@@ -10,18 +10,33 @@ use serde::{Deserialize, Serialize};
 const MAGIC: &[u8; 4] = b"LFDR";
 const HEADER: usize = 8;
 const TRAILER: usize = 4;
-/// Larger payloads are rejected as corrupt rather than allocated.
-const MAX_PAYLOAD: usize = 64 << 20;
+/// Larger payloads are rejected as corrupt rather than allocated (and refused on write).
+pub const MAX_PAYLOAD: usize = 64 << 20;
+
+/// The per-step chunks of a compressed field's extent, in step order, back to back from the
+/// extent's offset.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Chunks {
+    /// Stored bytes of each step: its LZ4 block, or the raw step when the size equals the
+    /// step's (see [`super::codec`]).
+    pub sizes: Vec<u32>,
+    /// CRC-32 of each step's stored bytes.
+    pub crc32: Vec<u32>,
+}
 
 /// Where one field of one episode lives in its segment file.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Extent {
     /// Byte offset in the field's segment file.
     pub offset: u64,
-    /// Byte length (`steps × step_bytes`).
+    /// Byte length (`steps × step_bytes` uncompressed, the sum of the chunk sizes compressed).
     pub bytes: u64,
     /// CRC-32 of those bytes.
     pub crc32: u32,
+    /// The steps' chunks, for a compressed field; absent (and not written) otherwise, so
+    /// records of uncompressed fields keep the version-1 layout.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chunks: Option<Chunks>,
 }
 
 /// One committed episode.
@@ -37,17 +52,21 @@ pub struct Record {
     pub meta: serde_json::Value,
 }
 
-/// Frames a record for appending to the log.
+/// Frames a record for appending to the log; None when its payload would exceed
+/// [`MAX_PAYLOAD`] (readers would take the frame for damage).
 #[must_use]
-pub fn encode(record: &Record) -> Vec<u8> {
+pub fn encode(record: &Record) -> Option<Vec<u8>> {
     // A struct of plain fields and a JSON value always serialises.
     let payload = serde_json::to_vec(record).unwrap_or_default();
+    if payload.len() > MAX_PAYLOAD {
+        return None;
+    }
     let mut out = Vec::with_capacity(HEADER + payload.len() + TRAILER);
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&(payload.len() as u32).to_le_bytes());
     out.extend_from_slice(&payload);
     out.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
-    out
+    Some(out)
 }
 
 /// Decodes every complete, intact record from the start of `bytes`.
@@ -128,19 +147,35 @@ mod tests {
         Record {
             episode,
             steps: 3,
-            extents: vec![Extent {
-                offset: 10 * episode,
-                bytes: 12,
-                crc32: 7,
-            }],
+            extents: vec![
+                Extent {
+                    offset: 10 * episode,
+                    bytes: 12,
+                    crc32: 7,
+                    chunks: None,
+                },
+                Extent {
+                    offset: 3 * episode,
+                    bytes: 5,
+                    crc32: 9,
+                    chunks: Some(Chunks {
+                        sizes: vec![2, 3],
+                        crc32: vec![4, 5],
+                    }),
+                },
+            ],
             meta: serde_json::json!({"task": "OM", "seed": episode}),
         }
     }
 
+    fn enc(r: &Record) -> Vec<u8> {
+        encode(r).unwrap()
+    }
+
     #[test]
     fn records_round_trip() {
-        let mut log = encode(&record(0));
-        log.extend(encode(&record(1)));
+        let mut log = enc(&record(0));
+        log.extend(enc(&record(1)));
         let (records, used) = decode_all(&log);
         assert_eq!(records, vec![record(0), record(1)]);
         assert_eq!(used, log.len());
@@ -148,9 +183,9 @@ mod tests {
 
     #[test]
     fn a_torn_tail_is_not_a_record() {
-        let mut log = encode(&record(0));
+        let mut log = enc(&record(0));
         let whole = log.len();
-        let second = encode(&record(1));
+        let second = enc(&record(1));
         for cut in 0..second.len() {
             let mut torn = log.clone();
             torn.extend_from_slice(&second[..cut]);
@@ -164,9 +199,9 @@ mod tests {
 
     #[test]
     fn a_flipped_byte_ends_the_log_there() {
-        let mut log = encode(&record(0));
+        let mut log = enc(&record(0));
         let first = log.len();
-        log.extend(encode(&record(1)));
+        log.extend(enc(&record(1)));
         log[first + 12] ^= 0x40;
         let (records, used) = decode_all(&log);
         assert_eq!(records.len(), 1);
@@ -175,11 +210,11 @@ mod tests {
 
     #[test]
     fn damage_followed_by_intact_records_is_told_apart_from_a_torn_tail() {
-        let mut log = encode(&record(0));
+        let mut log = enc(&record(0));
         let second = log.len();
-        log.extend(encode(&record(1)));
+        log.extend(enc(&record(1)));
         let third = log.len();
-        log.extend(encode(&record(2)));
+        log.extend(enc(&record(2)));
         log[second + 12] ^= 0x40;
         let (_, used) = decode_all(&log);
         assert_eq!(find_record_after(&log, used), Some(third));
@@ -189,7 +224,7 @@ mod tests {
 
     #[test]
     fn torn_tails_are_told_apart_from_damaged_ones() {
-        let frame = encode(&record(4));
+        let frame = enc(&record(4));
         for cut in 0..frame.len() {
             assert!(tail_is_torn(&frame[..cut]), "cut at {cut}");
         }
@@ -200,6 +235,21 @@ mod tests {
             "a whole frame with a bad checksum is damage"
         );
         assert!(!tail_is_torn(b"garbage!"));
+    }
+
+    #[test]
+    fn uncompressed_extents_keep_the_version_1_layout() {
+        let text = serde_json::to_string(&record(1).extents[0]).unwrap();
+        assert_eq!(text, r#"{"offset":10,"bytes":12,"crc32":7}"#);
+        let old: Extent = serde_json::from_str(&text).unwrap();
+        assert_eq!(old.chunks, None);
+    }
+
+    #[test]
+    fn an_oversized_record_is_refused_not_written() {
+        let mut r = record(0);
+        r.meta = serde_json::json!({ "blob": "x".repeat(MAX_PAYLOAD) });
+        assert!(encode(&r).is_none());
     }
 
     #[test]

@@ -1,5 +1,6 @@
 //! The in-memory store with a bounded capacity: the online memory of rollouts and deployment.
-//! When a commit would exceed the capacity, the oldest episodes are evicted first.
+//! When a commit would exceed the capacity, the oldest episodes are evicted first. Every field is
+//! kept uncompressed here (a field's compression only applies on disk).
 
 use std::collections::VecDeque;
 
@@ -99,7 +100,8 @@ impl MemoryStore {
     /// # Errors
     /// As the disk store's `append`.
     pub fn append(&mut self, fields: &[&[u8]], steps: u64) -> Result<()> {
-        self.schema.check_steps(fields, steps)?;
+        let first = self.open.as_ref().map(|o| o.steps);
+        self.schema.check_steps(fields, steps, first)?;
         let open = self.open.as_mut().ok_or_else(|| {
             Error::State("append outside an episode; call begin_episode(meta) first".into())
         })?;
@@ -162,11 +164,20 @@ impl Source for MemoryStore {
 
     fn read(&self, i: usize, f: usize, start: u64, steps: u64, out: &mut [u8]) -> Result<()> {
         let e = self.get(i)?;
-        let step = self.schema.fields[f].step_bytes();
-        if start + steps > e.steps || out.len() as u64 != steps * step as u64 {
+        let field = self.schema.fields.get(f).ok_or_else(|| {
+            Error::InvalidArgument(format!(
+                "field index {f} is out of range; the store has {} fields",
+                self.schema.fields.len()
+            ))
+        })?;
+        let step = field.step_bytes();
+        let fits = start
+            .checked_add(steps)
+            .is_some_and(|end| end <= e.steps && out.len() as u64 == steps * step as u64);
+        if !fits {
             return Err(Error::InvalidArgument(format!(
                 "steps {start}..{} of episode {i} (length {}) into {} bytes",
-                start + steps,
+                start.saturating_add(steps),
                 e.steps,
                 out.len()
             )));
@@ -188,6 +199,7 @@ mod tests {
             dtype: DType::U8,
             shape: vec![2],
             allow_nan: false,
+            compression: super::super::schema::Compression::None,
         };
         MemoryStore::new(Schema::new(vec![f]).unwrap(), capacity).unwrap()
     }

@@ -3,8 +3,9 @@
 //! A store is a directory:
 //!
 //! ```text
-//! schema.json    the fields (name, dtype, per-step shape), written once at creation
+//! schema.json    the fields (name, dtype, per-step shape, compression), written once at creation
 //! <field>.seg    one append-only segment per field: every step's bytes, episode after episode
+//!                (a compressed field: one checksummed chunk per step, see [`codec`])
 //! commits.log    one framed, checksummed record per committed episode (see [`log`])
 //! LOCK           held (advisory lock) by the one writer
 //! ```
@@ -14,11 +15,13 @@
 //! on disk, so a writer killed at any moment leaves every committed episode intact and no
 //! partial one visible; the next writer truncates the uncommitted tails. Readers (any number,
 //! any process) see the episodes whose records they have read and pick up new ones on
-//! `refresh`. Each extent carries a CRC-32, checked by [`store::Store::verify`].
+//! `refresh`. Each extent carries a CRC-32, checked by [`store::Store::verify`]; each chunk of a
+//! compressed field carries its own, checked on every read before it is decoded.
 //!
 //! [`memory::MemoryStore`] keeps a bounded ring of episodes in RAM instead (oldest evicted
 //! first), for rollouts and deployment; both are a [`source::Source`] for the sampler.
 
+pub mod codec;
 pub mod log;
 pub mod memory;
 pub mod sampler;

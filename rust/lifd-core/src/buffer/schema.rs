@@ -78,6 +78,56 @@ impl DType {
     }
 }
 
+/// How a field's steps are stored on disk.
+///
+/// Compressed steps are stored one chunk per step (see [`super::codec`]), so a window or a
+/// single step is read and decoded without touching its neighbours. An in-memory store keeps
+/// every field uncompressed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Compression {
+    /// Raw little-endian bytes, memory-mappable (the default, and the only kind before format
+    /// version 2).
+    #[default]
+    None,
+    /// LZ4 block format, one block per step; a step that does not shrink is stored raw.
+    Lz4,
+}
+
+impl Compression {
+    /// The name used in schemas and error messages (`"lz4"`).
+    #[must_use]
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::Lz4 => "lz4",
+        }
+    }
+
+    /// Parses a codec name (`"none"` or `"lz4"`).
+    ///
+    /// # Errors
+    /// [`Error::InvalidArgument`] listing the valid names.
+    pub fn parse(name: &str) -> Result<Self> {
+        match name {
+            "none" => Ok(Self::None),
+            "lz4" => Ok(Self::Lz4),
+            _ => Err(Error::InvalidArgument(format!(
+                "unknown compression {name:?}; use \"lz4\" or none"
+            ))),
+        }
+    }
+
+    /// Whether this is [`Compression::None`].
+    #[must_use]
+    pub fn is_none(&self) -> bool {
+        *self == Self::None
+    }
+}
+
+/// The largest step of a compressed field: chunk sizes are stored as `u32`.
+pub const MAX_COMPRESSED_STEP: usize = 1 << 31;
+
 /// One per-step field.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Field {
@@ -91,6 +141,10 @@ pub struct Field {
     /// rejected.
     #[serde(default)]
     pub allow_nan: bool,
+    /// How the field's steps are stored on disk; absent from the schema file when none, so a
+    /// store without compression keeps the version-1 layout.
+    #[serde(default, skip_serializing_if = "Compression::is_none")]
+    pub compression: Compression,
 }
 
 impl Field {
@@ -104,7 +158,9 @@ impl Field {
 /// The fields of a store, fixed at creation.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Schema {
-    /// Format version of the store (this code writes 1).
+    /// Format version of the store: 1 when every field is uncompressed (readable by every lifd),
+    /// 2 when some field is compressed (so that a lifd that reads only version 1 refuses the
+    /// store instead of handing out compressed bytes as data).
     pub version: u32,
     /// The fields, in order.
     pub fields: Vec<Field>,
@@ -115,7 +171,7 @@ impl Schema {
     ///
     /// # Errors
     /// [`Error::InvalidArgument`] for no fields, an empty, duplicate or non-`[A-Za-z0-9_]` name,
-    /// a zero-sized dimension, or `allow_nan` on a non-float field.
+    /// a zero-sized dimension, a step too large to address, or `allow_nan` on a non-float field.
     pub fn new(fields: Vec<Field>) -> Result<Self> {
         if fields.is_empty() {
             return Err(Error::InvalidArgument(
@@ -146,6 +202,24 @@ impl Schema {
                     f.name, f.shape
                 )));
             }
+            let bytes = f
+                .shape
+                .iter()
+                .try_fold(f.dtype.size(), |acc, &d| acc.checked_mul(d))
+                .filter(|&b| isize::try_from(b).is_ok());
+            let Some(bytes) = bytes else {
+                return Err(Error::InvalidArgument(format!(
+                    "field {:?}: one step of shape {:?} is too large to address",
+                    f.name, f.shape
+                )));
+            };
+            if !f.compression.is_none() && bytes > MAX_COMPRESSED_STEP {
+                return Err(Error::InvalidArgument(format!(
+                    "field {:?}: a compressed step may hold at most {MAX_COMPRESSED_STEP} bytes, \
+                     this one holds {bytes}",
+                    f.name
+                )));
+            }
             if f.allow_nan && !f.dtype.is_float() {
                 return Err(Error::InvalidArgument(format!(
                     "field {:?} is {}; allow_nan only applies to float fields",
@@ -154,7 +228,38 @@ impl Schema {
                 )));
             }
         }
-        Ok(Self { version: 1, fields })
+        let version = if fields.iter().all(|f| f.compression.is_none()) {
+            1
+        } else {
+            2
+        };
+        Ok(Self { version, fields })
+    }
+
+    /// Checks a schema read from a store's file: its fields must pass [`Schema::new`], and a
+    /// version-1 schema may not compress (a version-2 one may, and need not).
+    ///
+    /// # Errors
+    /// [`Error::SchemaMismatch`] for a version this code does not read, [`Error::InvalidArgument`]
+    /// for fields [`Schema::new`] rejects or compression in a version-1 schema.
+    pub fn check_stored(self) -> Result<Self> {
+        if !(1..=2).contains(&self.version) {
+            return Err(Error::SchemaMismatch(format!(
+                "format version {}; this lifd reads versions 1 and 2",
+                self.version
+            )));
+        }
+        let checked = Self::new(self.fields)?;
+        if checked.version > self.version {
+            return Err(Error::InvalidArgument(format!(
+                "it says format version {} but compresses a field (version {})",
+                self.version, checked.version
+            )));
+        }
+        Ok(Self {
+            version: self.version,
+            fields: checked.fields,
+        })
     }
 
     /// Index of the field called `name`.
@@ -176,11 +281,17 @@ impl Schema {
 
 impl Schema {
     /// Checks `steps` steps given as one byte run per field: the field count, each run's
-    /// length and NaN where a field forbids it.
+    /// length and NaN where a field forbids it. `first` is the episode step the first of them
+    /// would become (None outside an episode), for the error message.
+    ///
+    /// NaN is refused unless the field declares `allow_nan` (then NaN is data, e.g. a missing
+    /// value, and its bit pattern is kept). Infinities are always accepted: they are values
+    /// (the depth of a ray that hits nothing, an open joint limit), not the absence of one.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] naming the field.
-    pub fn check_steps(&self, fields: &[&[u8]], steps: u64) -> Result<()> {
+    /// [`Error::InvalidArgument`] naming the field for a wrong count or length,
+    /// [`Error::NonFinite`] naming the field and step for a NaN the field forbids.
+    pub fn check_steps(&self, fields: &[&[u8]], steps: u64, first: Option<u64>) -> Result<()> {
         if fields.len() != self.fields.len() {
             return Err(Error::InvalidArgument(format!(
                 "got {} fields, the schema has {}",
@@ -197,11 +308,22 @@ impl Schema {
                     bytes.len()
                 )));
             }
-            if !f.allow_nan && has_nan(f.dtype, bytes) {
-                return Err(Error::InvalidArgument(format!(
-                    "field {:?} holds NaN, which its schema forbids",
-                    f.name
-                )));
+            if f.allow_nan {
+                continue;
+            }
+            let step = f.step_bytes().max(1);
+            if let Some(k) = bytes.chunks_exact(step).position(|s| has_nan(f.dtype, s)) {
+                let at = match first {
+                    Some(first) => format!("episode step {}", first + k as u64),
+                    None => format!("step {k} of the call"),
+                };
+                return Err(Error::NonFinite {
+                    name: format!("field {:?}", f.name),
+                    location: format!(
+                        "{at}: NaN, which its schema forbids (declare allow_nan=True to store \
+                         NaN, e.g. as a missing value; infinities are always accepted)"
+                    ),
+                });
             }
         }
         Ok(())
@@ -238,6 +360,7 @@ mod tests {
             dtype,
             shape: shape.to_vec(),
             allow_nan: false,
+            compression: Compression::None,
         }
     }
 
@@ -275,6 +398,35 @@ mod tests {
         let text = serde_json::to_string(&s).unwrap();
         assert!(text.contains("\"f16\""));
         assert_eq!(serde_json::from_str::<Schema>(&text).unwrap(), s);
+    }
+
+    #[test]
+    fn compression_sets_version_2_and_stays_out_of_uncompressed_schemas() {
+        let plain = Schema::new(vec![field("rgb", DType::U8, &[4, 4, 3])]).unwrap();
+        assert_eq!(plain.version, 1);
+        let text = serde_json::to_string(&plain).unwrap();
+        assert!(!text.contains("compression"), "{text}");
+        let mut f = field("rgb", DType::U8, &[4, 4, 3]);
+        f.compression = Compression::parse("lz4").unwrap();
+        let packed = Schema::new(vec![f, field("a", DType::F32, &[7])]).unwrap();
+        assert_eq!(packed.version, 2);
+        let text = serde_json::to_string(&packed).unwrap();
+        assert!(text.contains(r#""compression":"lz4""#), "{text}");
+        let back: Schema = serde_json::from_str(&text).unwrap();
+        assert_eq!(back.check_stored().unwrap(), packed);
+        let err = Compression::parse("zstd").unwrap_err().to_string();
+        assert!(err.contains("\"zstd\"") && err.contains("lz4"), "{err}");
+    }
+
+    #[test]
+    fn steps_too_large_to_address_are_rejected() {
+        let huge = field("x", DType::F64, &[usize::MAX / 4, 3]);
+        assert!(Schema::new(vec![huge]).is_err());
+        let mut big = field("x", DType::U8, &[1 << 16, 1 << 16]);
+        assert!(Schema::new(vec![big.clone()]).is_ok());
+        big.compression = Compression::Lz4;
+        let err = Schema::new(vec![big]).unwrap_err().to_string();
+        assert!(err.contains("compressed step"), "{err}");
     }
 
     #[test]

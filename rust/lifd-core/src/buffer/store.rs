@@ -1,18 +1,32 @@
 //! The on-disk store: one writer appending episodes, readers in any process.
 
+use std::cell::RefCell;
 use std::fs::{self, File, OpenOptions};
-use std::io::{BufWriter, Read, Seek, SeekFrom, Write};
+use std::io::{BufWriter, ErrorKind, Read, Seek, SeekFrom, Write};
 use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 
-use super::log::{decode_all, encode, find_record_after, tail_is_torn, Extent, Record};
-use super::schema::Schema;
+use rayon::prelude::*;
+
+use super::codec;
+use super::log::{
+    decode_all, encode, find_record_after, tail_is_torn, Chunks, Extent, Record, MAX_PAYLOAD,
+};
+use super::schema::{Compression, Schema};
 use super::source::Source;
 use crate::{Error, Result};
 
 const SCHEMA_FILE: &str = "schema.json";
 const LOG_FILE: &str = "commits.log";
 const LOCK_FILE: &str = "LOCK";
+/// Compressed chunks are read in runs of about this many bytes (at least one chunk): a window
+/// is one read, a whole episode a few, and the per-thread buffer stays small.
+const READ_RUN: u64 = 4 << 20;
+
+thread_local! {
+    /// Each reading thread's buffer for compressed chunks, reused across reads.
+    static SCRATCH: RefCell<Vec<u8>> = const { RefCell::new(Vec::new()) };
+}
 
 fn io(path: &Path, what: &str) -> impl FnOnce(std::io::Error) -> Error {
     let path = path.display().to_string();
@@ -35,6 +49,10 @@ struct OpenEpisode {
     meta: serde_json::Value,
     steps: u64,
     crcs: Vec<crc32fast::Hasher>,
+    /// Bytes appended to each segment so far.
+    written: Vec<u64>,
+    /// The chunk table of each compressed field (None for an uncompressed one).
+    chunks: Vec<Option<Chunks>>,
 }
 
 /// The writer's half: the lock, append handles and the committed ends.
@@ -55,8 +73,99 @@ pub struct Store {
     schema: Schema,
     segments: Vec<File>,
     records: Vec<Record>,
+    /// Per visible episode and field: where each compressed step's chunk ends, relative to the
+    /// extent's offset (empty for an uncompressed field).
+    chunk_ends: Vec<Vec<Vec<u64>>>,
     log_consumed: u64,
     writer: Option<Writer>,
+}
+
+/// Checks a committed record against the schema and indexes its compressed chunks. A record
+/// that passed its checksum but does not fit the schema (a writer bug, or a forged log) is
+/// refused here, so reads never index past a table or trust a chunk larger than a step.
+fn index_record(schema: &Schema, r: &Record) -> Result<Vec<Vec<u64>>> {
+    let corrupt = |field: &str, detail: String| Error::Corrupt {
+        episode: r.episode,
+        field: field.into(),
+        detail,
+    };
+    if r.extents.len() != schema.fields.len() {
+        return Err(corrupt(
+            LOG_FILE,
+            format!(
+                "its commit record has {} extents for {} fields",
+                r.extents.len(),
+                schema.fields.len()
+            ),
+        ));
+    }
+    let mut ends = Vec::with_capacity(r.extents.len());
+    for (f, x) in schema.fields.iter().zip(&r.extents) {
+        let step = f.step_bytes() as u64;
+        match (f.compression, &x.chunks) {
+            (Compression::None, None) => {
+                if r.steps.checked_mul(step) != Some(x.bytes) {
+                    return Err(corrupt(
+                        &f.name,
+                        format!("its record spans {} bytes for {} steps", x.bytes, r.steps),
+                    ));
+                }
+                ends.push(Vec::new());
+            }
+            (Compression::None, Some(_)) | (_, None) => {
+                return Err(corrupt(
+                    &f.name,
+                    "its record's chunk table does not fit the field's compression".into(),
+                ));
+            }
+            (_, Some(c)) => {
+                if c.sizes.len() as u64 != r.steps || c.crc32.len() as u64 != r.steps {
+                    return Err(corrupt(
+                        &f.name,
+                        format!(
+                            "its chunk table lists {} sizes and {} checksums for {} steps",
+                            c.sizes.len(),
+                            c.crc32.len(),
+                            r.steps
+                        ),
+                    ));
+                }
+                let mut at = 0_u64;
+                let mut e = Vec::with_capacity(c.sizes.len());
+                for (k, &size) in c.sizes.iter().enumerate() {
+                    if size == 0 || u64::from(size) > step {
+                        return Err(corrupt(
+                            &f.name,
+                            format!("step {k}'s chunk is {size} bytes; a step has {step}"),
+                        ));
+                    }
+                    at += u64::from(size);
+                    e.push(at);
+                }
+                if at != x.bytes {
+                    return Err(corrupt(
+                        &f.name,
+                        format!("its chunks add up to {at} bytes, its extent to {}", x.bytes),
+                    ));
+                }
+                ends.push(e);
+            }
+        }
+    }
+    Ok(ends)
+}
+
+/// Encodes the steps of a compressed field, in parallel when there are several.
+fn encode_steps(compression: Compression, bytes: &[u8], step: usize) -> Vec<Vec<u8>> {
+    if bytes.len() <= step {
+        return vec![codec::encode(compression, bytes)];
+    }
+    crate::pool::install(|| {
+        bytes
+            .par_chunks(step)
+            .map(|s| codec::encode(compression, s))
+            .collect()
+    })
 }
 
 impl Store {
@@ -106,17 +215,15 @@ impl Store {
             &schema_path,
             "reading the schema (is this an episode store?)",
         ))?;
-        let schema: Schema = serde_json::from_slice(&text).map_err(|e| Error::Io {
+        let invalid = |e: &dyn std::fmt::Display| Error::Io {
             path: schema_path.display().to_string(),
             message: format!("the schema is not valid: {e}"),
+        };
+        let schema: Schema = serde_json::from_slice(&text).map_err(|e| invalid(&e))?;
+        let schema = schema.check_stored().map_err(|e| match e {
+            Error::SchemaMismatch(m) => Error::SchemaMismatch(format!("{} is {m}", dir.display())),
+            other => invalid(&other),
         })?;
-        if schema.version != 1 {
-            return Err(Error::SchemaMismatch(format!(
-                "{} is format version {}; this lifd reads version 1",
-                dir.display(),
-                schema.version
-            )));
-        }
         let mut segments = Vec::with_capacity(schema.fields.len());
         for f in &schema.fields {
             let p = dir.join(format!("{}.seg", f.name));
@@ -127,6 +234,7 @@ impl Store {
             schema,
             segments,
             records: Vec::new(),
+            chunk_ends: Vec::new(),
             log_consumed: 0,
             writer: None,
         };
@@ -156,6 +264,10 @@ impl Store {
         let log_path = self.dir.join(LOG_FILE);
         let bytes = fs::read(&log_path).map_err(io(&log_path, "reading the commit log"))?;
         let (records, used) = decode_all(&bytes);
+        let chunk_ends = records
+            .iter()
+            .map(|r| index_record(&self.schema, r))
+            .collect::<Result<Vec<_>>>()?;
         if !tail_is_torn(&bytes[used..]) && find_record_after(&bytes, used).is_none() {
             // A whole record that fails its checks is damage, not an interrupted append.
             return Err(Error::Corrupt {
@@ -225,6 +337,7 @@ impl Store {
         log.sync_all().map_err(io(&log_path, "syncing"))?;
         self.log_consumed = used as u64;
         self.records = records;
+        self.chunk_ends = chunk_ends;
         self.writer = Some(Writer {
             _lock: lock,
             log,
@@ -238,7 +351,8 @@ impl Store {
     /// Reads records committed since the last call; returns how many episodes are visible.
     ///
     /// # Errors
-    /// [`Error::Io`] when the log cannot be read.
+    /// [`Error::Io`] when the log cannot be read, [`Error::Corrupt`] for an intact record that
+    /// does not fit the schema (then none of the new records is taken).
     pub fn refresh(&mut self) -> Result<usize> {
         if self.writer.is_some() {
             return Ok(self.records.len());
@@ -251,7 +365,13 @@ impl Store {
         f.read_to_end(&mut tail)
             .map_err(io(&log_path, "reading the commit log"))?;
         let (records, used) = decode_all(&tail);
+        // All new records or none: a refused one leaves this handle as it was.
+        let ends = records
+            .iter()
+            .map(|r| index_record(&self.schema, r))
+            .collect::<Result<Vec<_>>>()?;
         self.records.extend(records);
+        self.chunk_ends.extend(ends);
         self.log_consumed += used as u64;
         Ok(self.records.len())
     }
@@ -310,21 +430,123 @@ impl Store {
     /// # Errors
     /// [`Error::InvalidArgument`] for a range outside the episode or a wrong `out` length,
     /// [`Error::Io`] for a failed read.
+    ///
+    /// A compressed field's chunks are checked against their checksums and decoded on the way
+    /// (an uncompressed one is copied as stored; [`Store::verify`] checks it).
+    ///
+    /// # Errors
+    /// [`Error::Corrupt`] naming the episode, field and step of a compressed chunk that fails
+    /// its checksum, does not decode, or lies past the end of a truncated segment.
     pub fn read(&self, i: usize, f: usize, start: u64, steps: u64, out: &mut [u8]) -> Result<()> {
         let r = self.record(i)?;
-        let step = self.schema.fields[f].step_bytes() as u64;
-        if start + steps > r.steps || out.len() as u64 != steps * step {
+        let field = self.schema.fields.get(f).ok_or_else(|| {
+            Error::InvalidArgument(format!(
+                "field index {f} is out of range; the store has {} fields",
+                self.schema.fields.len()
+            ))
+        })?;
+        let step = field.step_bytes() as u64;
+        let fits = start
+            .checked_add(steps)
+            .is_some_and(|end| end <= r.steps && out.len() as u64 == steps * step);
+        if !fits {
             return Err(Error::InvalidArgument(format!(
                 "steps {start}..{} of episode {i} (length {}) into {} bytes",
-                start + steps,
+                start.saturating_add(steps),
                 r.steps,
                 out.len()
             )));
+        }
+        if r.extents[f].chunks.is_some() {
+            return self.read_chunks(i, f, start, out);
         }
         let at = r.extents[f].offset + start * step;
         self.segments[f]
             .read_exact_at(out, at)
             .map_err(io(&self.segment_path(f), "reading"))
+    }
+
+    /// Reads and decodes the compressed steps `start..` of field `f` of episode `i` that fill
+    /// `out` (already checked to fit the episode).
+    fn read_chunks(&self, i: usize, f: usize, start: u64, out: &mut [u8]) -> Result<()> {
+        SCRATCH.with(|cell| {
+            // A nested read on this thread (none today) would get a buffer of its own.
+            let mut local = Vec::new();
+            let mut guard = cell.try_borrow_mut();
+            let buf = match guard.as_deref_mut() {
+                Ok(b) => b,
+                Err(_) => &mut local,
+            };
+            let result = self.read_chunks_into(i, f, start, out, buf);
+            if buf.len() as u64 > 2 * READ_RUN {
+                *buf = Vec::new(); // one huge step: do not keep its buffer
+            }
+            result
+        })
+    }
+
+    fn read_chunks_into(
+        &self,
+        i: usize,
+        f: usize,
+        start: u64,
+        out: &mut [u8],
+        buf: &mut Vec<u8>,
+    ) -> Result<()> {
+        let field = &self.schema.fields[f];
+        let x = &self.records[i].extents[f];
+        let crcs = x.chunks.as_ref().map_or(&[][..], |c| &c.crc32[..]);
+        let ends = &self.chunk_ends[i][f];
+        let begin = |s: usize| if s == 0 { 0 } else { ends[s - 1] };
+        let step = field.step_bytes();
+        let corrupt = |detail: String| Error::Corrupt {
+            episode: i as u64,
+            field: field.name.clone(),
+            detail,
+        };
+        let (first, stop) = (start as usize, start as usize + out.len() / step);
+        let mut s = first;
+        while s < stop {
+            // A run of whole chunks of about READ_RUN bytes, at least one.
+            let lo = begin(s);
+            let mut e = s + 1;
+            while e < stop && ends[e] - lo <= READ_RUN {
+                e += 1;
+            }
+            let n = (ends[e - 1] - lo) as usize;
+            if buf.len() < n {
+                buf.resize(n, 0);
+            }
+            let run = &mut buf[..n];
+            self.segments[f]
+                .read_exact_at(run, x.offset + lo)
+                .map_err(|err| {
+                    if err.kind() == ErrorKind::UnexpectedEof {
+                        let len = self.segments[f].metadata().map_or(0, |m| m.len());
+                        let t = (s..e).find(|&t| x.offset + ends[t] > len).unwrap_or(s);
+                        corrupt(format!(
+                            "the segment ends inside step {t}'s compressed chunk; it was \
+                             truncated"
+                        ))
+                    } else {
+                        io(&self.segment_path(f), "reading")(err)
+                    }
+                })?;
+            for t in s..e {
+                let chunk = &run[(begin(t) - lo) as usize..(ends[t] - lo) as usize];
+                if crc32fast::hash(chunk) != crcs[t] {
+                    return Err(corrupt(format!(
+                        "checksum mismatch in step {t}'s compressed chunk: the stored bytes \
+                         changed after commit"
+                    )));
+                }
+                let dst = &mut out[(t - first) * step..(t - first + 1) * step];
+                codec::decode(field.compression, chunk, dst)
+                    .map_err(|e| corrupt(format!("step {t}'s compressed chunk: {e}")))?;
+            }
+            s = e;
+        }
+        Ok(())
     }
 
     /// Recomputes the checksum of every field of episode `i`.
@@ -342,12 +564,44 @@ impl Store {
                     field: field.name.clone(),
                     detail: format!("its bytes cannot be read ({e}); the segment was truncated"),
                 })?;
+            let Some(chunks) = &x.chunks else {
+                if crc32fast::hash(&buf) != x.crc32 {
+                    return Err(Error::Corrupt {
+                        episode: i as u64,
+                        field: field.name.clone(),
+                        detail: "checksum mismatch: the stored bytes changed after commit".into(),
+                    });
+                }
+                continue;
+            };
+            // Compressed: name the step whose chunk changed, and decode every chunk, so that a
+            // store that verifies is a store whose reads succeed.
+            let ends = &self.chunk_ends[i][f];
+            let corrupt = |detail: String| Error::Corrupt {
+                episode: i as u64,
+                field: field.name.clone(),
+                detail,
+            };
+            let chunk = |t: usize| {
+                let lo = if t == 0 { 0 } else { ends[t - 1] as usize };
+                &buf[lo..ends[t] as usize]
+            };
+            if let Some(t) = (0..ends.len()).find(|&t| crc32fast::hash(chunk(t)) != chunks.crc32[t])
+            {
+                return Err(corrupt(format!(
+                    "checksum mismatch: the stored bytes changed after commit (in step {t}'s \
+                     compressed chunk)"
+                )));
+            }
             if crc32fast::hash(&buf) != x.crc32 {
-                return Err(Error::Corrupt {
-                    episode: i as u64,
-                    field: field.name.clone(),
-                    detail: "checksum mismatch: the stored bytes changed after commit".into(),
-                });
+                return Err(corrupt(
+                    "checksum mismatch: the stored bytes changed after commit".into(),
+                ));
+            }
+            let mut step = vec![0_u8; field.step_bytes()];
+            for t in 0..ends.len() {
+                codec::decode(field.compression, chunk(t), &mut step)
+                    .map_err(|e| corrupt(format!("step {t}'s compressed chunk: {e}")))?;
             }
         }
         Ok(())
@@ -366,6 +620,12 @@ impl Store {
     /// [`Error::State`] when an episode is already open or the store is read-only.
     pub fn begin_episode(&mut self, meta: serde_json::Value) -> Result<()> {
         let n = self.schema.fields.len();
+        let chunks = self
+            .schema
+            .fields
+            .iter()
+            .map(|f| (!f.compression.is_none()).then(Chunks::default))
+            .collect();
         let w = self.writer()?;
         if w.open.is_some() {
             return Err(Error::State(
@@ -376,31 +636,67 @@ impl Store {
             meta,
             steps: 0,
             crcs: vec![crc32fast::Hasher::new(); n],
+            written: vec![0; n],
+            chunks,
         });
         Ok(())
     }
 
     /// Appends `steps` steps; `fields[k]` holds `steps × step_bytes` bytes of schema field `k`.
     /// Every field is checked before anything is written, so a rejected call writes nothing.
+    /// A compressed field's steps are encoded first (in parallel when there are several), one
+    /// chunk per step.
     ///
     /// # Errors
-    /// [`Error::State`] outside an episode, [`Error::InvalidArgument`] for a wrong field count,
-    /// byte length or a NaN in a field that forbids it, [`Error::Io`] for a failed write.
+    /// [`Error::State`] outside an episode, [`Error::InvalidArgument`] for a wrong field count
+    /// or byte length, [`Error::NonFinite`] for a NaN in a field that forbids it, [`Error::Io`]
+    /// for a failed write.
     pub fn append(&mut self, fields: &[&[u8]], steps: u64) -> Result<()> {
-        self.schema.check_steps(fields, steps)?;
+        let first = self
+            .writer
+            .as_ref()
+            .and_then(|w| w.open.as_ref())
+            .map(|o| o.steps);
+        self.schema.check_steps(fields, steps, first)?;
+        if self.writer()?.open.is_none() {
+            return Err(Error::State(
+                "append outside an episode; call begin_episode(meta) first".into(),
+            ));
+        }
+        let encoded: Vec<Option<Vec<Vec<u8>>>> = self
+            .schema
+            .fields
+            .iter()
+            .zip(fields)
+            .map(|(f, bytes)| {
+                (!f.compression.is_none())
+                    .then(|| encode_steps(f.compression, bytes, f.step_bytes()))
+            })
+            .collect();
         let dir = self.dir.clone();
         let names: Vec<String> = self.schema.fields.iter().map(|f| f.name.clone()).collect();
         let w = self.writer()?;
-        let open = w.open.as_mut().ok_or_else(|| {
-            Error::State("append outside an episode; call begin_episode(meta) first".into())
-        })?;
+        let Some(open) = w.open.as_mut() else {
+            return Err(Error::State("append outside an episode".into()));
+        };
         let mut failed = None;
-        for (k, bytes) in fields.iter().enumerate() {
-            if let Err(e) = w.segments[k].write_all(bytes) {
-                failed = Some(io(&dir.join(format!("{}.seg", names[k])), "appending")(e));
-                break;
+        'fields: for (k, (bytes, chunks)) in fields.iter().zip(&encoded).enumerate() {
+            let pieces: Vec<&[u8]> = match chunks {
+                None => vec![bytes],
+                Some(c) => c.iter().map(Vec::as_slice).collect(),
+            };
+            for piece in pieces {
+                if let Err(e) = w.segments[k].write_all(piece) {
+                    failed = Some(io(&dir.join(format!("{}.seg", names[k])), "appending")(e));
+                    break 'fields;
+                }
+                open.crcs[k].update(piece);
+                open.written[k] += piece.len() as u64;
+                if let Some(table) = open.chunks[k].as_mut() {
+                    table.sizes.push(piece.len() as u32);
+                    table.crc32.push(crc32fast::hash(piece));
+                }
             }
-            open.crcs[k].update(bytes);
         }
         if let Some(err) = failed {
             // Some fields got this step and others not: the episode cannot be completed.
@@ -415,57 +711,67 @@ impl Store {
     /// the episode's index.
     ///
     /// # Errors
-    /// [`Error::State`] outside an episode or for an episode without steps, [`Error::Io`].
+    /// [`Error::State`] outside an episode, for an episode without steps, or one whose record
+    /// would exceed the log's frame limit (metadata or chunk tables over 64 MiB; the episode
+    /// stays open, to be aborted); [`Error::Io`].
     pub fn end_episode(&mut self) -> Result<u64> {
         let episode = self.records.len() as u64;
-        let steps_bytes: Vec<u64> = self
-            .schema
-            .fields
-            .iter()
-            .map(|f| f.step_bytes() as u64)
-            .collect();
         let dir = self.dir.clone();
+        let log_len = self.log_consumed;
         let w = self.writer()?;
-        let Some(open) = w.open.take() else {
+        let Some(open) = w.open.as_ref() else {
             return Err(Error::State("end_episode without begin_episode".into()));
         };
         if open.steps == 0 {
-            w.open = Some(open);
             return Err(Error::State(
                 "the open episode has no steps; append at least one, or abort_episode()".into(),
             ));
         }
-        let mut extents = Vec::with_capacity(w.segments.len());
-        for (k, seg) in w.segments.iter_mut().enumerate() {
-            seg.flush()
-                .and_then(|()| seg.get_ref().sync_data())
-                .map_err(io(&dir, "syncing"))?;
-            let bytes = open.steps * steps_bytes[k];
-            extents.push(Extent {
+        let extents: Vec<Extent> = (0..w.segments.len())
+            .map(|k| Extent {
                 offset: w.ends[k],
-                bytes,
+                bytes: open.written[k],
                 crc32: open.crcs[k].clone().finalize(),
-            });
-        }
+                chunks: open.chunks[k].clone(),
+            })
+            .collect();
         let record = Record {
             episode,
             steps: open.steps,
             extents,
-            meta: open.meta,
+            meta: open.meta.clone(),
         };
-        let frame = encode(&record);
+        let Some(frame) = encode(&record) else {
+            return Err(Error::State(format!(
+                "the episode's commit record would exceed {} MiB (its metadata, or the chunk \
+                 tables of {} steps); abort_episode() and write it as shorter episodes",
+                MAX_PAYLOAD >> 20,
+                open.steps
+            )));
+        };
+        for seg in &mut w.segments {
+            seg.flush()
+                .and_then(|()| seg.get_ref().sync_data())
+                .map_err(io(&dir, "syncing"))?;
+        }
         let log_path = dir.join(LOG_FILE);
-        w.log
-            .write_all(&frame)
-            .map_err(io(&log_path, "appending a commit"))?;
-        w.log
-            .sync_data()
-            .map_err(io(&log_path, "syncing a commit"))?;
+        if let Err(e) = w.log.write_all(&frame).and_then(|()| w.log.sync_data()) {
+            // Leave neither a partial frame nor the episode's bytes behind: the next commit
+            // must start where the last one ended.
+            let _ = w.log.set_len(log_len);
+            let _ = w.log.seek(SeekFrom::End(0));
+            let _ = self.abort_episode();
+            let err = io(&log_path, "appending a commit")(e);
+            return Err(Error::State(format!("{err}; the open episode was aborted")));
+        }
+        w.open = None;
         for (end, x) in w.ends.iter_mut().zip(&record.extents) {
             *end = x.offset + x.bytes;
         }
+        let ends = index_record(&self.schema, &record)?;
         self.log_consumed += frame.len() as u64;
         self.records.push(record);
+        self.chunk_ends.push(ends);
         Ok(episode)
     }
 
@@ -527,22 +833,80 @@ mod tests {
     use super::super::schema::{DType, Field};
     use super::*;
 
-    fn schema() -> Schema {
+    fn schema_with(rgb: Compression) -> Schema {
         Schema::new(vec![
             Field {
                 name: "rgb".into(),
                 dtype: DType::U8,
                 shape: vec![2, 2, 3],
                 allow_nan: false,
+                compression: rgb,
             },
             Field {
                 name: "action".into(),
                 dtype: DType::F32,
                 shape: vec![2],
                 allow_nan: false,
+                compression: Compression::None,
             },
         ])
         .unwrap()
+    }
+
+    fn schema() -> Schema {
+        schema_with(Compression::None)
+    }
+
+    /// A smooth 16x16 RGB frame that LZ4 shrinks, different for every `v`.
+    fn frame(v: u8) -> Vec<u8> {
+        (0..16 * 16 * 3)
+            .map(|i| v.wrapping_add((i / 40) as u8))
+            .collect()
+    }
+
+    fn image_schema() -> Schema {
+        Schema::new(vec![
+            Field {
+                name: "rgb".into(),
+                dtype: DType::U8,
+                shape: vec![16, 16, 3],
+                allow_nan: false,
+                compression: Compression::Lz4,
+            },
+            Field {
+                name: "action".into(),
+                dtype: DType::F32,
+                shape: vec![2],
+                allow_nan: false,
+                compression: Compression::None,
+            },
+        ])
+        .unwrap()
+    }
+
+    /// Episodes of 3, 5 and 4 steps: rgb frame(10 e + t), action [e, t].
+    fn image_store(path: &Path) -> Vec<Vec<Vec<u8>>> {
+        let mut w = Store::create(path, image_schema()).unwrap();
+        let mut frames = Vec::new();
+        for (e, n) in [3_u8, 5, 4].into_iter().enumerate() {
+            w.begin_episode(serde_json::json!({ "e": e })).unwrap();
+            let ep: Vec<Vec<u8>> = (0..n).map(|t| frame(10 * e as u8 + t)).collect();
+            // The first step alone, the rest as one batch: both paths of append.
+            let a: Vec<u8> = [e as f32, 0.0]
+                .iter()
+                .flat_map(|x| x.to_le_bytes())
+                .collect();
+            w.append(&[&ep[0], &a], 1).unwrap();
+            let rest: Vec<u8> = ep[1..].concat();
+            let acts: Vec<u8> = (1..n)
+                .flat_map(|t| [e as f32, f32::from(t)])
+                .flat_map(f32::to_le_bytes)
+                .collect();
+            w.append(&[&rest, &acts], u64::from(n - 1)).unwrap();
+            w.end_episode().unwrap();
+            frames.push(ep);
+        }
+        frames
     }
 
     fn step(v: u8) -> (Vec<u8>, Vec<u8>) {
@@ -683,6 +1047,311 @@ mod tests {
         );
         assert_eq!(fs::metadata(&seg).unwrap().len(), 5);
         assert!(Store::open(&path, false).unwrap().verify(0).is_err());
+    }
+
+    #[test]
+    fn compressed_steps_round_trip_for_any_range() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s");
+        let frames = image_store(&path);
+        let r = Store::open(&path, false).unwrap();
+        assert_eq!(r.schema().version, 2);
+        assert_eq!(r.lengths(), vec![3, 5, 4]);
+        let seg = fs::metadata(path.join("rgb.seg")).unwrap().len();
+        assert!(seg < 12 * 768 / 4, "frames should shrink: {seg} bytes");
+        for (i, ep) in frames.iter().enumerate() {
+            r.verify(i).unwrap();
+            for start in 0..ep.len() {
+                for n in 1..=ep.len() - start {
+                    let mut out = vec![0_u8; n * 768];
+                    r.read(i, 0, start as u64, n as u64, &mut out).unwrap();
+                    assert_eq!(
+                        out,
+                        ep[start..start + n].concat(),
+                        "episode {i} {start}+{n}"
+                    );
+                }
+            }
+        }
+        let mut a = [0_u8; 8];
+        r.read(1, 1, 4, 1, &mut a).unwrap();
+        assert_eq!(a[4..], 4.0_f32.to_le_bytes());
+        // Out of range: the field, the steps, the buffer.
+        assert!(r.read(0, 2, 0, 1, &mut a).is_err());
+        assert!(r.read(0, 0, 2, 2, &mut vec![0; 1536]).is_err());
+        assert!(r.read(0, 0, 0, 1, &mut vec![0; 767]).is_err());
+        assert!(r.read(0, 0, u64::MAX, 2, &mut vec![0; 1536]).is_err());
+    }
+
+    #[test]
+    fn a_reopened_writer_continues_a_compressed_segment() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s");
+        let frames = image_store(&path);
+        {
+            let mut w = Store::open(&path, true).unwrap();
+            w.begin_episode(serde_json::json!({})).unwrap();
+            let a = [0_u8; 8];
+            w.append(&[&frame(99), &a], 1).unwrap();
+            w.end_episode().unwrap();
+            // An uncommitted step, then a kill: cut on the next open.
+            w.begin_episode(serde_json::json!({})).unwrap();
+            w.append(&[&frame(98), &a], 1).unwrap();
+            w.writer.as_mut().unwrap().segments[0].flush().unwrap();
+        }
+        let w = Store::open(&path, true).unwrap();
+        assert_eq!(w.lengths(), vec![3, 5, 4, 1]);
+        let mut out = vec![0_u8; 768];
+        w.read(3, 0, 0, 1, &mut out).unwrap();
+        assert_eq!(out, frame(99));
+        w.read(2, 0, 3, 1, &mut out).unwrap();
+        assert_eq!(out, frames[2][3]);
+        for i in 0..4 {
+            w.verify(i).unwrap();
+        }
+    }
+
+    #[test]
+    fn incompressible_steps_are_stored_raw_and_read_back() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s");
+        let mut w = Store::create(&path, schema_with(Compression::Lz4)).unwrap();
+        w.begin_episode(serde_json::json!({})).unwrap();
+        let (rgb, a) = step(7);
+        let noisy: Vec<u8> = (0..12_u8).map(|i| i.wrapping_mul(73) ^ 0x5a).collect();
+        w.append(
+            &[
+                &[rgb.clone(), noisy.clone()].concat(),
+                &[a.clone(), a].concat(),
+            ],
+            2,
+        )
+        .unwrap();
+        w.end_episode().unwrap();
+        // 12-byte steps never shrink under LZ4: stored as they are, 24 bytes in all.
+        assert_eq!(fs::metadata(path.join("rgb.seg")).unwrap().len(), 24);
+        let mut out = vec![0_u8; 24];
+        w.read(0, 0, 0, 2, &mut out).unwrap();
+        assert_eq!(out, [rgb, noisy].concat());
+        w.verify(0).unwrap();
+    }
+
+    fn chunk_offset(path: &Path, episode: usize, step: usize) -> (u64, u64) {
+        let r = Store::open(path, false).unwrap();
+        let x = &r.record(episode).unwrap().extents[0];
+        let ends = &r.chunk_ends[episode][0];
+        let lo = if step == 0 { 0 } else { ends[step - 1] };
+        (x.offset + lo, ends[step] - lo)
+    }
+
+    #[test]
+    fn a_flipped_byte_in_a_compressed_chunk_names_episode_field_and_step() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s");
+        let frames = image_store(&path);
+        let (at, len) = chunk_offset(&path, 1, 2);
+        let seg = path.join("rgb.seg");
+        let mut bytes = fs::read(&seg).unwrap();
+        bytes[(at + len / 2) as usize] ^= 0x20;
+        fs::write(&seg, bytes).unwrap();
+        let r = Store::open(&path, false).unwrap();
+        let err = r.verify(1).unwrap_err();
+        assert!(
+            matches!(&err, Error::Corrupt { episode: 1, field, detail }
+                if field == "rgb" && detail.contains("checksum mismatch")
+                    && detail.contains("step 2")),
+            "{err}"
+        );
+        let mut out = vec![0_u8; 768 * 3];
+        let err = r.read(1, 0, 1, 3, &mut out).unwrap_err();
+        assert!(
+            matches!(&err, Error::Corrupt { episode: 1, field, detail }
+                if field == "rgb" && detail.contains("step 2")),
+            "{err}"
+        );
+        // The steps around it, the other episodes and the other field still read.
+        let mut one = vec![0_u8; 768];
+        r.read(1, 0, 3, 1, &mut one).unwrap();
+        assert_eq!(one, frames[1][3]);
+        r.verify(0).unwrap();
+        r.verify(2).unwrap();
+        let mut a = [0_u8; 8];
+        r.read(1, 1, 2, 1, &mut a).unwrap();
+    }
+
+    #[test]
+    fn a_truncated_compressed_segment_is_corruption_not_a_panic() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s");
+        image_store(&path);
+        let (at, len) = chunk_offset(&path, 2, 1);
+        let seg = path.join("rgb.seg");
+        OpenOptions::new()
+            .write(true)
+            .open(&seg)
+            .unwrap()
+            .set_len(at + len / 2)
+            .unwrap();
+        let r = Store::open(&path, false).unwrap();
+        let mut out = vec![0_u8; 768 * 2];
+        let err = r.read(2, 0, 0, 2, &mut out).unwrap_err();
+        assert!(
+            matches!(&err, Error::Corrupt { episode: 2, detail, .. } if detail.contains("truncated")),
+            "{err}"
+        );
+        r.read(2, 0, 0, 1, &mut out[..768]).unwrap();
+        assert!(r.verify(2).is_err());
+        r.verify(1).unwrap();
+        assert!(matches!(
+            Store::open(&path, true),
+            Err(Error::Corrupt { .. })
+        ));
+    }
+
+    /// Rewrites the last commit record with `edit` applied (and a valid checksum).
+    fn forge_last_record(path: &Path, edit: impl FnOnce(&mut Record)) {
+        let log_path = path.join(LOG_FILE);
+        let bytes = fs::read(&log_path).unwrap();
+        let (mut records, _) = decode_all(&bytes);
+        let mut out = Vec::new();
+        let last = records.len() - 1;
+        edit(&mut records[last]);
+        for r in &records {
+            out.extend(encode(r).unwrap());
+        }
+        fs::write(&log_path, out).unwrap();
+    }
+
+    #[test]
+    fn a_record_that_does_not_fit_the_schema_is_refused() {
+        type Edit = fn(&mut Record);
+        let edits: [(Edit, &str); 5] = [
+            (
+                |r| r.extents[0].chunks.as_mut().unwrap().sizes[0] = 769,
+                "769 bytes",
+            ),
+            (
+                |r| r.extents[0].chunks.as_mut().unwrap().sizes[1] = 0,
+                "0 bytes",
+            ),
+            (
+                |r| r.extents[0].chunks.as_mut().unwrap().crc32.truncate(1),
+                "checksums",
+            ),
+            (|r| r.extents[0].chunks = None, "compression"),
+            (|r| r.extents[1].bytes += 8, "bytes for"),
+        ];
+        for (edit, want) in edits {
+            let dir = tempfile::tempdir().unwrap();
+            let path = dir.path().join("s");
+            image_store(&path);
+            forge_last_record(&path, edit);
+            let err = Store::open(&path, false).unwrap_err();
+            assert!(
+                matches!(&err, Error::Corrupt { episode: 2, detail, .. } if detail.contains(want)),
+                "{want}: {err}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_reader_refuses_a_bad_new_record_and_keeps_what_it_had() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s");
+        let mut w = Store::create(&path, image_schema()).unwrap();
+        let mut r = Store::open(&path, false).unwrap();
+        w.begin_episode(serde_json::json!({})).unwrap();
+        w.append(&[&frame(1), &[0; 8]], 1).unwrap();
+        w.end_episode().unwrap();
+        drop(w);
+        forge_last_record(&path, |r| r.extents.truncate(1));
+        assert!(r.refresh().is_err());
+        assert_eq!(r.len(), 0);
+    }
+
+    #[test]
+    fn a_version_1_store_without_compression_keys_opens() {
+        // The schema and record layout written before compression existed.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s");
+        fs::create_dir(&path).unwrap();
+        fs::write(
+            path.join(SCHEMA_FILE),
+            r#"{"version": 1, "fields": [{"name": "x", "dtype": "u8", "shape": [2],
+                "allow_nan": false}]}"#,
+        )
+        .unwrap();
+        fs::write(path.join("x.seg"), [1_u8, 2, 3, 4]).unwrap();
+        let payload = format!(
+            r#"{{"episode":0,"steps":2,"extents":[{{"offset":0,"bytes":4,"crc32":{}}}],"meta":{{}}}}"#,
+            crc32fast::hash(&[1, 2, 3, 4])
+        );
+        let mut frame = b"LFDR".to_vec();
+        frame.extend((payload.len() as u32).to_le_bytes());
+        frame.extend(payload.as_bytes());
+        frame.extend(crc32fast::hash(payload.as_bytes()).to_le_bytes());
+        fs::write(path.join(LOG_FILE), frame).unwrap();
+        let mut w = Store::open(&path, true).unwrap();
+        assert_eq!(w.schema().version, 1);
+        w.verify(0).unwrap();
+        let mut out = [0_u8; 4];
+        w.read(0, 0, 0, 2, &mut out).unwrap();
+        assert_eq!(out, [1, 2, 3, 4]);
+        w.begin_episode(serde_json::json!({})).unwrap();
+        w.append(&[&[5, 6]], 1).unwrap();
+        w.end_episode().unwrap();
+        // An uncompressed store stays version 1, its records without chunk tables.
+        let text = fs::read_to_string(path.join(LOG_FILE)).unwrap_or_default();
+        assert!(!text.contains("chunks"));
+        assert_eq!(Store::open(&path, false).unwrap().len(), 2);
+    }
+
+    #[test]
+    fn an_inconsistent_schema_file_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s");
+        image_store(&path);
+        let schema_path = path.join(SCHEMA_FILE);
+        let text = fs::read_to_string(&schema_path).unwrap();
+        fs::write(
+            &schema_path,
+            text.replace("\"version\": 2", "\"version\": 1"),
+        )
+        .unwrap();
+        let err = Store::open(&path, false).unwrap_err();
+        assert!(err.to_string().contains("compresses a field"), "{err}");
+        fs::write(
+            &schema_path,
+            text.replace("\"version\": 2", "\"version\": 3"),
+        )
+        .unwrap();
+        assert!(matches!(
+            Store::open(&path, false),
+            Err(Error::SchemaMismatch(_))
+        ));
+        fs::write(&schema_path, text.replace("\"lz4\"", "\"zstd\"")).unwrap();
+        let err = Store::open(&path, false).unwrap_err();
+        assert!(err.to_string().contains("zstd"), "{err}");
+    }
+
+    #[test]
+    fn nan_is_a_non_finite_error_naming_field_and_step() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut w = Store::create(&dir.path().join("s"), schema()).unwrap();
+        w.begin_episode(serde_json::json!({})).unwrap();
+        let (rgb, a) = step(1);
+        w.append(&[&rgb, &a], 1).unwrap();
+        let two = [rgb.clone(), rgb].concat();
+        let nan: Vec<u8> = [0.0, 1.0, f32::NAN, 0.0]
+            .iter()
+            .flat_map(|x: &f32| x.to_le_bytes())
+            .collect();
+        let err = w.append(&[&two, &nan], 2).unwrap_err();
+        assert!(
+            matches!(&err, Error::NonFinite { name, location }
+                if name == "field \"action\"" && location.starts_with("episode step 2")),
+            "{err}"
+        );
     }
 
     #[test]
