@@ -29,6 +29,7 @@ from lifd.errors import (
     InvalidDtypeError,
     InvalidInputError,
     LifdError,
+    NonFiniteError,
     SchemaMismatchError,
     ShapeError,
     StoreError,
@@ -1029,22 +1030,22 @@ BAD_WRITES: list[tuple[str, bool, dict[str, Any], type[Exception], str]] = [
         "nan-f32",
         True,
         with_(good_steps(3), a=nan_at_end(3)),
-        InvalidInputError,
-        r"field \"a\" holds NaN",
+        NonFiniteError,
+        r"field \"a\" holds a non-finite value .* at episode step 3: NaN, which its schema forbids",
     ),
     (
         "nan-f16",
         False,
         with_(good_step(), h=np.array([1.0, np.nan], np.float16)),
-        InvalidInputError,
-        r"field \"h\" holds NaN",
+        NonFiniteError,
+        r"field \"h\" holds .* at episode step 1: NaN",
     ),
     (
         "nan-python-float",
         False,
         with_(good_step(), a=[0.0, float("nan")]),
-        InvalidInputError,
-        r"field \"a\" holds NaN",
+        NonFiniteError,
+        r"field \"a\" holds .* at episode step 1: NaN",
     ),
 ]
 
@@ -1102,7 +1103,9 @@ def test_nan_and_inf_rules(tmp_path: Path) -> None:
                 "loose": np.array([[np.nan, 1], [2, -np.nan]], np.float32),
             }
         )
-        with pytest.raises(InvalidInputError, match=r"field \"strict\" holds NaN"):
+        # NaN where the schema forbids it is a NonFiniteError (still an InvalidInputError and a
+        # ValueError), naming the field and the episode step it would have been.
+        with pytest.raises(NonFiniteError, match=r"field \"strict\" holds .* episode step 3: NaN"):
             store.append({"strict": [np.nan, 0.0], "loose": [0.0, 0.0]})
         store.end_episode()
         ep = store.episode(0)
@@ -1254,9 +1257,9 @@ def test_open_refuses_a_damaged_or_newer_schema(tmp_path: Path) -> None:
     schema_file = path / "schema.json"
     text = schema_file.read_text()
     schema = json.loads(text)
-    schema["version"] = 2
+    schema["version"] = 3
     schema_file.write_text(json.dumps(schema))
-    with pytest.raises(SchemaMismatchError, match="version 2"):
+    with pytest.raises(SchemaMismatchError, match="version 3"):
         EpisodeStore.open(path)
     schema_file.write_text(text[: len(text) // 2])
     with pytest.raises(StoreIOError, match="schema is not valid"):

@@ -82,6 +82,22 @@ class _LazyStore:
             self._arrays = OrderedDict()
         return self._store
 
+    def step(self, episode: int, t: int, name: str) -> NDArray[Any]:
+        """(*shape) step ``t`` of one field of one episode.
+
+        Uncompressed fields come from the cached memory map of the episode; a compressed field
+        decodes that one step (caching decoded episodes would cost a whole episode of decoding
+        and memory per item of a shuffled epoch).
+        """
+        store = self.get()
+        if store._field(name).compression is None:
+            mapped: NDArray[Any] = self.array(episode, name)[t]
+            return mapped
+        if episode >= len(store):
+            store.refresh()  # an index taken from a newer view of the store
+        decoded: NDArray[Any] = store.read(episode, name, t, t + 1)[0]
+        return decoded
+
     def array(self, episode: int, name: str) -> NDArray[Any]:
         """(T, *shape) read-only memory map of one field of one episode (cached)."""
         store = self.get()
@@ -258,7 +274,7 @@ class StepDataset(Dataset[Sample]):
     def __getitem__(self, index: int) -> Sample:
         """Item ``index``: a dict of (*shape) tensors plus () int64 "episode" and "step"."""
         e, t = self.locate(index)
-        item = {name: _tensor(self._handle.array(e, name)[t]) for name in self.fields}
+        item = {name: _tensor(self._handle.step(e, t, name)) for name in self.fields}
         item["episode"] = torch.tensor(e, dtype=torch.int64)
         item["step"] = torch.tensor(t, dtype=torch.int64)
         return item if self.transform is None else self.transform(item)

@@ -4,11 +4,28 @@ A store is a directory written by one process and read by any number (DataLoader
 store that is still being written). An episode becomes visible when :meth:`EpisodeStore.end_episode`
 returns; a writer killed at any moment loses at most the episode it had open. The storage and
 sampling run in Rust (``lifd._core.EpisodeStore``); this module checks names, dtypes and shapes
-and hands out numpy arrays (memory-mapped, without copies, for whole episodes).
+and hands out numpy arrays (memory-mapped, without copies, for whole episodes of uncompressed
+fields).
+
+A field may be stored compressed on disk (``Field(..., compression="lz4")``, meant for images):
+each step becomes one LZ4 chunk with its own CRC-32, checked and decoded on every read, so a
+window of T steps decodes exactly T chunks and a single step one. A step that does not shrink
+(sensor noise defeats LZ4) is kept raw, costing a copy instead of a decode. Uncompressed fields
+keep the zero-copy memory-mapped path. A store with a compressed field is format version 2 (a
+lifd that reads only version 1 refuses it); stores without one stay version 1.
+
+NaN is refused in float fields unless the field declares ``allow_nan=True`` (then NaN is data,
+e.g. a missing value, and its bits are kept): a NaN that slips into observations or actions is
+almost always a bug, so it raises :class:`~lifd.errors.NonFiniteError` naming the field and
+step. Infinities are always accepted: they are values (the depth of a ray that hits nothing, an
+open joint limit), not the absence of one.
 
 Example::
 
-    fields = [Field("rgb", "u8", (224, 224, 3)), Field("action", "f32", (7,))]
+    fields = [
+        Field("rgb", "u8", (224, 224, 3), compression="lz4"),
+        Field("action", "f32", (7,)),
+    ]
     with EpisodeStore.create("runs/demos", fields) as store:
         store.begin_episode({"task": "OM", "seed": 0})
         store.extend({"rgb": rgb, "action": actions})  # (T, 224, 224, 3), (T, 7)
@@ -39,9 +56,15 @@ from lifd.errors import (
     UnknownFieldError,
 )
 
-__all__ = ["DTypeName", "Episode", "EpisodeStore", "Field", "Windows"]
+__all__ = ["CompressionName", "DTypeName", "Episode", "EpisodeStore", "Field", "Windows"]
 
 DTypeName = Literal["u8", "i32", "i64", "f16", "f32", "f64", "bool"]
+CompressionName = Literal["lz4"]
+"""On-disk codecs of a field (None: uncompressed). zstd is not built in: on noisy camera frames
+it saves 1.2-1.4x where LZ4 saves nothing, on rendered frames it saves 20% more than LZ4 at
+half LZ4's decoding speed; LZ4 alone keeps the core free of a C library."""
+
+_CODECS: tuple[str, ...] = ("lz4",)
 
 _NUMPY: dict[str, np.dtype[Any]] = {
     "u8": np.dtype(np.uint8),
@@ -62,19 +85,32 @@ class Field:
         name: ``[A-Za-z0-9_]+``, at most 64 characters.
         dtype: element type: u8, i32, i64, f16, f32, f64 or bool.
         shape: per-step shape, e.g. ``(224, 224, 3)``; ``()`` for a scalar.
-        allow_nan: accept NaN in a float field (rejected by default).
+        allow_nan: accept NaN in a float field (rejected by default with NonFiniteError;
+            infinities are always accepted).
+        compression: ``"lz4"`` to store the field compressed on disk, one checksummed chunk
+            per step (worth it for images: rendered frames shrink several times, noisy camera
+            frames hardly); None (default) stores raw bytes, read back memory-mapped. An
+            in-memory store keeps every field uncompressed.
     """
 
     name: str
     dtype: DTypeName
     shape: tuple[int, ...] = ()
     allow_nan: bool = False
+    compression: CompressionName | None = None
 
     def __post_init__(self) -> None:
-        """Checks the dtype name and the shape."""
+        """Checks the dtype name, the shape and the codec name."""
         if self.dtype not in _NUMPY:
             raise InvalidInputError(
                 f"field {self.name!r}: unknown dtype {self.dtype!r}; use one of {list(_NUMPY)}"
+            )
+        codec: object = self.compression  # checked at run time: any value may come in
+        if codec is not None and codec not in _CODECS:
+            hint = " (zstd is not built in)" if codec == "zstd" else ""
+            raise InvalidInputError(
+                f"field {self.name!r}: unknown compression {codec!r}{hint}; use one of "
+                f"{list(_CODECS)} or None"
             )
         if not isinstance(self.shape, tuple | list):
             raise ShapeError(
@@ -115,7 +151,9 @@ class Windows:
 class Episode(Mapping[str, NDArray[Any]]):
     """One committed episode: a read-only mapping from field name to a (T, *shape) array.
 
-    The arrays are memory-mapped from the store's segment files: nothing is copied until used.
+    Arrays of uncompressed fields are memory-mapped from the store's segment files: nothing is
+    copied until used. A compressed field is decoded whole into a new read-only array on every
+    lookup; for a few steps of it use :meth:`EpisodeStore.read`.
     """
 
     def __init__(self, store: EpisodeStore, index: int) -> None:
@@ -150,7 +188,13 @@ class EpisodeStore:
         self._core = core
         schema = json.loads(core.schema_json())
         self.fields: tuple[Field, ...] = tuple(
-            Field(f["name"], f["dtype"], tuple(f["shape"]), bool(f.get("allow_nan", False)))
+            Field(
+                f["name"],
+                f["dtype"],
+                tuple(f["shape"]),
+                bool(f.get("allow_nan", False)),
+                f.get("compression"),
+            )
             for f in schema["fields"]
         )
         self._index = {f.name: i for i, f in enumerate(self.fields)}
@@ -187,6 +231,7 @@ class EpisodeStore:
 
         Returns:
             The store; reading, sampling and writing work as on disk, episode arrays are copies.
+            Fields declaring compression are kept uncompressed in memory.
         """
         if not 0 < capacity < 2**63:
             raise InvalidInputError(
@@ -302,8 +347,12 @@ class EpisodeStore:
     def verify(self, index: int | None = None) -> None:
         """Recomputes checksums of one episode or of all.
 
+        For a compressed field every chunk is also checked on its own and decoded, so a store
+        that verifies is one whose reads succeed.
+
         Raises:
-            CorruptDataError: naming the first episode and field whose bytes changed.
+            CorruptDataError: naming the first episode and field whose bytes changed (and, for a
+                compressed field, the step whose chunk changed).
         """
         for i in range(len(self)) if index is None else [self._check_index(index)]:
             self._core.verify(i)
@@ -318,14 +367,52 @@ class EpisodeStore:
             raise InvalidInputError(f"episode index {i} is out of range; {n} episodes")
         return i % n
 
+    def read(self, index: int, name: str, start: int = 0, stop: int | None = None) -> NDArray[Any]:
+        """Steps ``start:stop`` of one field of one episode, as a new read-only array.
+
+        Unlike ``episode(index)[name]`` this copies, and for a compressed field it decodes only
+        the steps asked for (one chunk per step), so it is the way to read single steps.
+
+        Args:
+            index: the episode (negative counts from the end).
+            name: the field.
+            start: first step, ``0 <= start <= stop``.
+            stop: one past the last step (default: the episode's length).
+
+        Returns:
+            (stop - start, *shape) array of the field's dtype.
+
+        Raises:
+            InvalidInputError: an index or step range outside the episode.
+            UnknownFieldError: ``name`` is not a field.
+            CorruptDataError: a compressed chunk fails its checksum or does not decode (the
+                message names the episode, field and step).
+        """
+        i = self._check_index(index)
+        f = self._field(name)
+        steps = int(self.lengths[i])
+        stop = steps if stop is None else stop
+        try:
+            lo, hi = operator.index(start), operator.index(stop)
+        except TypeError:
+            raise InvalidInputError(
+                f"start and stop must be ints, got {start!r}, {stop!r}"
+            ) from None
+        if not 0 <= lo <= hi <= steps:
+            raise InvalidInputError(
+                f"steps {lo}:{hi} are outside episode {i}, which has {steps} steps"
+            )
+        out = np.empty((hi - lo, *f.shape), dtype=f.numpy_dtype)
+        if hi > lo:
+            self._core.read(i, self._index[name], out.reshape(-1).view(np.uint8), lo)
+        out.flags.writeable = False
+        return out
+
     def _field_array(self, index: int, name: str) -> NDArray[Any]:
         f = self._field(name)
         steps = int(self.lengths[index])
-        if self._core.is_memory():
-            out = np.empty((steps, *f.shape), dtype=f.numpy_dtype)
-            self._core.read(index, self._index[name], out.reshape(-1).view(np.uint8))
-            out.flags.writeable = False
-            return out
+        if self._core.is_memory() or f.compression is not None:
+            return self.read(index, name)
         path, offset, nbytes = self._core.extent(index, self._index[name])
         if os.path.getsize(path) < offset + nbytes:
             raise CorruptDataError(
@@ -449,11 +536,25 @@ class EpisodeStore:
         self._core.begin_episode(text)
 
     def append(self, step: Mapping[str, ArrayLike]) -> None:
-        """Appends one step: ``step[name]`` has the field's shape and dtype."""
+        """Appends one step: ``step[name]`` has the field's shape and dtype.
+
+        A rejected step writes nothing.
+
+        Raises:
+            StoreStateError: no episode is open, or the store is read-only.
+            InvalidInputError: a field is missing or extra.
+            ShapeError: a field has the wrong shape.
+            InvalidDtypeError: a field has the wrong dtype (no silent casts).
+            NonFiniteError: NaN in a float field without ``allow_nan`` (infinities are fine).
+        """
         self._write(step, batched=False)
 
     def extend(self, steps: Mapping[str, ArrayLike]) -> None:
-        """Appends several steps: ``steps[name]`` is (n, *shape) for every field."""
+        """Appends several steps: ``steps[name]`` is (n, *shape) for every field.
+
+        Compressed fields are encoded in parallel over the steps, so extending by a batch is
+        faster than appending them one by one. Raises as :meth:`append`.
+        """
         self._write(steps, batched=True)
 
     def end_episode(self) -> int:
@@ -493,15 +594,21 @@ class EpisodeStore:
 def _schema_json(fields: Sequence[Field]) -> str:
     if not fields:
         raise InvalidInputError("a store needs at least one field")
-    return json.dumps(
-        {
-            "version": 1,
-            "fields": [
-                {"name": f.name, "dtype": f.dtype, "shape": list(f.shape), "allow_nan": f.allow_nan}
-                for f in fields
-            ],
+    entries: list[dict[str, Any]] = []
+    for f in fields:
+        entry: dict[str, Any] = {
+            "name": f.name,
+            "dtype": f.dtype,
+            "shape": list(f.shape),
+            "allow_nan": f.allow_nan,
         }
-    )
+        if f.compression is not None:
+            entry["compression"] = f.compression
+        entries.append(entry)
+    # Version 2 only when something is compressed, so that other stores stay readable by a lifd
+    # that reads version 1 (the core derives the same version from the fields).
+    version = 1 if all(f.compression is None for f in fields) else 2
+    return json.dumps({"version": version, "fields": entries})
 
 
 def _check_json_ints(value: object, where: str) -> None:
