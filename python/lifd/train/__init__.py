@@ -1,0 +1,1 @@
+"""Training: the stage schedules, their loops and checkpoints."""

@@ -1,0 +1,157 @@
+"""Crash-safe training checkpoints: safetensors weights, optimiser state, JSON progress.
+
+A checkpoint is a folder ``<run>/ckpt-<step>/`` holding ``model.safetensors`` (the trainable
+module's state dict), ``optim.pt`` (optimiser, scheduler and RNG states: plain tensors and
+containers, so it loads with ``weights_only=True``) and ``state.json`` (step and free-form
+progress). It is written under a temporary name and renamed into place, and ``<run>/latest``
+(the name of the newest complete checkpoint) is replaced atomically afterwards, so a process
+killed at any moment leaves the previous checkpoint intact and resumable.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import Tensor
+
+from lifd.errors import CheckpointError
+
+__all__ = [
+    "Checkpoint",
+    "latest_checkpoint",
+    "load_checkpoint",
+    "save_checkpoint",
+    "save_tensors_atomic",
+]
+
+_LATEST = "latest"
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """A loaded checkpoint.
+
+    Attributes:
+        path: its folder.
+        step: optimiser steps taken when it was written.
+        model: name -> tensor state dict of the trained module.
+        optim: optimiser / scheduler / RNG states as saved.
+        state: the JSON progress record.
+    """
+
+    path: Path
+    step: int
+    model: dict[str, Tensor]
+    optim: dict[str, Any]
+    state: dict[str, Any]
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_synced(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def save_tensors_atomic(
+    tensors: dict[str, Tensor], path: str | os.PathLike[str], metadata: dict[str, str] | None = None
+) -> None:
+    """Write a safetensors file so that ``path`` holds either the old or the new file, whole."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, tmp, metadata)
+    with open(tmp, "rb+") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def save_checkpoint(
+    run_dir: str | os.PathLike[str],
+    step: int,
+    model: dict[str, Tensor],
+    optim: dict[str, Any],
+    state: dict[str, Any],
+    *,
+    keep: int = 2,
+) -> Path:
+    """Write a checkpoint atomically and point ``latest`` at it.
+
+    Args:
+        run_dir: the run folder (created if missing).
+        step: optimiser steps taken.
+        model: state dict to store as safetensors (tensors are copied to the CPU).
+        optim: optimiser and scheduler state dicts and RNG states (torch.save-able containers).
+        state: JSON-serialisable progress (losses, config, ...).
+        keep: complete checkpoints to keep; older ones are deleted after the new one is live.
+
+    Returns:
+        The checkpoint folder.
+    """
+    run = Path(run_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    final = run / f"ckpt-{step:08d}"
+    tmp = run / f".ckpt-{step:08d}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    tensors = {k: v.detach().contiguous().cpu() for k, v in model.items()}
+    save_file(tensors, tmp / "model.safetensors")
+    torch.save(optim, tmp / "optim.pt")
+    _write_synced(tmp / "state.json", json.dumps({"step": step, **state}, indent=1).encode())
+    for name in ("model.safetensors", "optim.pt"):
+        with open(tmp / name, "rb+") as f:
+            os.fsync(f.fileno())
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    _fsync_dir(run)
+    pointer = run / f".{_LATEST}.tmp"
+    _write_synced(pointer, final.name.encode())
+    os.replace(pointer, run / _LATEST)
+    _fsync_dir(run)
+    old = sorted(p for p in run.glob("ckpt-*") if p.is_dir() and p != final)
+    for stale in old[: max(0, len(old) - (keep - 1))]:
+        shutil.rmtree(stale, ignore_errors=True)
+    return final
+
+
+def latest_checkpoint(run_dir: str | os.PathLike[str]) -> Path | None:
+    """The newest complete checkpoint folder of a run, or None if there is none."""
+    run = Path(run_dir)
+    pointer = run / _LATEST
+    if not pointer.is_file():
+        return None
+    path = run / pointer.read_text().strip()
+    return path if (path / "state.json").is_file() else None
+
+
+def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
+    """Read a checkpoint folder written by :func:`save_checkpoint`.
+
+    Raises:
+        CheckpointError: a missing or unreadable part.
+    """
+    path = Path(path)
+    try:
+        state = json.loads((path / "state.json").read_text())
+        model = load_file(path / "model.safetensors")
+        optim = torch.load(path / "optim.pt", map_location="cpu", weights_only=True)
+    except (OSError, ValueError, RuntimeError, KeyError, SafetensorError) as exc:
+        raise CheckpointError(f"cannot read checkpoint {str(path)!r}: {exc}") from exc
+    return Checkpoint(path=path, step=int(state["step"]), model=model, optim=optim, state=state)
