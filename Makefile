@@ -42,6 +42,7 @@ bench: setup ## criterion benches, then the Python side-by-side comparison
 	cargo bench -p lifd-benches
 	$(VENV)/python benches/python/bench_sci.py
 	$(VENV)/python benches/python/bench_buffer.py
+	$(VENV)/python benches/python/bench_encoder.py
 
 fmt: ## apply rustfmt and ruff format
 	cargo fmt --all
