@@ -7,6 +7,7 @@
 //! The `PyO3` binding crate (`lifd-py`) is a thin layer over this API.
 
 pub mod buffer;
+pub mod control;
 pub mod error;
 pub mod pool;
 pub mod sci;
