@@ -514,31 +514,49 @@ impl Store {
                 e += 1;
             }
             let n = (ends[e - 1] - lo) as usize;
+            let read_run = |run: &mut [u8]| {
+                self.segments[f]
+                    .read_exact_at(run, x.offset + lo)
+                    .map_err(|err| {
+                        if err.kind() == ErrorKind::UnexpectedEof {
+                            let len = self.segments[f].metadata().map_or(0, |m| m.len());
+                            let t = (s..e).find(|&t| x.offset + ends[t] > len).unwrap_or(s);
+                            corrupt(format!(
+                                "the segment ends inside step {t}'s compressed chunk; it was \
+                                 truncated"
+                            ))
+                        } else {
+                            io(&self.segment_path(f), "reading")(err)
+                        }
+                    })
+            };
+            let mismatch = |t: usize| {
+                corrupt(format!(
+                    "checksum mismatch in step {t}'s compressed chunk: the stored bytes changed \
+                     after commit"
+                ))
+            };
+            if n == (e - s) * step {
+                // Every step of the run is stored raw (none shrank): read straight into place.
+                let run = &mut out[(s - first) * step..(e - first) * step];
+                read_run(run)?;
+                for (t, chunk) in (s..e).zip(run.chunks_exact(step)) {
+                    if crc32fast::hash(chunk) != crcs[t] {
+                        return Err(mismatch(t));
+                    }
+                }
+                s = e;
+                continue;
+            }
             if buf.len() < n {
                 buf.resize(n, 0);
             }
             let run = &mut buf[..n];
-            self.segments[f]
-                .read_exact_at(run, x.offset + lo)
-                .map_err(|err| {
-                    if err.kind() == ErrorKind::UnexpectedEof {
-                        let len = self.segments[f].metadata().map_or(0, |m| m.len());
-                        let t = (s..e).find(|&t| x.offset + ends[t] > len).unwrap_or(s);
-                        corrupt(format!(
-                            "the segment ends inside step {t}'s compressed chunk; it was \
-                             truncated"
-                        ))
-                    } else {
-                        io(&self.segment_path(f), "reading")(err)
-                    }
-                })?;
+            read_run(run)?;
             for t in s..e {
                 let chunk = &run[(begin(t) - lo) as usize..(ends[t] - lo) as usize];
                 if crc32fast::hash(chunk) != crcs[t] {
-                    return Err(corrupt(format!(
-                        "checksum mismatch in step {t}'s compressed chunk: the stored bytes \
-                         changed after commit"
-                    )));
+                    return Err(mismatch(t));
                 }
                 let dst = &mut out[(t - first) * step..(t - first + 1) * step];
                 codec::decode(field.compression, chunk, dst)
