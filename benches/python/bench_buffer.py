@@ -30,6 +30,40 @@ drawn uniformly over valid start steps (a window lies fully inside one episode) 
   Both torchrl rows need ``torchrl`` and ``tensordict`` importable (imported lazily); they are
   skipped with a note otherwise.
 
+``--compressed`` runs the compressed-rgb case instead: frames rendered like a simulator's
+camera (a shaded wall and a perspective checkered floor, four lit spheres moving smoothly with
+specular highlights) plus Gaussian sensor noise of ``--noise`` grey levels (default 2, a
+camera; 0 is a noiseless render), against which it compares
+
+- ``lifd``: the uncompressed store (as above);
+- ``lifd lz4``: the same store with ``Field("rgb", ..., compression="lz4")`` (one LZ4 chunk per
+  step, decoded in parallel over the windows);
+- ``h5py gzip`` and ``h5py lzf``: the robomimic/LIBERO layout with h5py's gzip (level 4, what
+  robomimic's ``--compress`` gives) and lzf filters, chunked one step per chunk for ``rgb``
+  (the best case for window reads: a window decodes exactly its own frames; h5py's automatic
+  chunks would cut frames into pieces and decode them several times) and automatically for the
+  small fields;
+- ``numpy``: the in-RAM limit, as above.
+
+The table then also reports the bytes each backend's files take and the ratio to the raw data.
+
+Measured (``--compressed --episodes 40 --steps 150 --repeat 2 --batches 10``, 0.84 GiB raw, on a
+2-core Intel Xeon VM without GPU, shared and under load, HDF5 2.0 / h5py 3.16; windows/s, file
+ratio, append steps/s):
+
+=============  ==========================  ==========================
+backend        noise 2 (camera-like)       noise 0 (clean render)
+=============  ==========================  ==========================
+h5py gzip      21 w/s, 1.54x, 59 st/s      87 w/s, 11.5x, 287 st/s
+h5py lzf       25 w/s, 1.19x, 139 st/s     59 w/s, 6.39x, 532 st/s
+lifd (raw)     338 w/s, 1.00x, 2016 st/s   543 w/s, 1.00x, 1805 st/s
+lifd lz4       311 w/s, 1.00x, 1125 st/s   206 w/s, 7.85x, 1526 st/s
+numpy (RAM)    361 w/s                     726 w/s
+=============  ==========================  ==========================
+
+LZ4 cannot shrink noisy frames (every step is kept raw, read at nearly the raw store's rate);
+on clean renders it is 7.9x smaller at 2.4x h5py gzip's window rate and 5x its append rate.
+
 Every backend gathers the same (episode, start) indices in a repetition, and every backend's
 arrays are checked bit-identical to the numpy gather once before timing (except ``torchrl
 SliceSampler``, see above). The HDF5 file and the stores are read right after being written, so
@@ -97,11 +131,67 @@ class Data:
         return {k: a[lo:hi] for k, a in self.arrays.items()}
 
 
-def generate(episodes: int, steps: int, seed: int) -> Data:
+class Renderer:
+    """Frames like a simulator camera's: shaded wall, perspective checkered floor, lit spheres.
+
+    Four spheres per episode (random size, colour, start and velocity) move smoothly; each is
+    Lambert-shaded with a specular highlight. Gaussian sensor noise of ``noise`` grey levels
+    (from a bank of 8 noise frames, cycled) is added before rounding to uint8.
+    """
+
+    def __init__(self, noise: float, seed: int) -> None:
+        h, w, _ = IMAGE
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        self.yy, self.xx = yy, xx
+        horizon = 0.45 * h
+        wall = np.stack([150 + 30 * xx / w, 160 + 20 * yy / h, 175 + 0 * xx], axis=-1)
+        depth = np.maximum(yy - horizon, 1.0)
+        u, v = (xx - w / 2) / depth * 40, 2000 / depth
+        checker = ((np.floor(u / 8) + np.floor(v / 8)) % 2) * 18
+        floor = np.stack([110 + checker, 90 + checker, 70 + checker / 2], axis=-1)
+        floor *= (0.6 + 0.4 * yy / h)[..., None]
+        self.background = np.where((yy > horizon)[..., None], floor, wall).astype(np.float32)
+        rng = np.random.default_rng(seed)
+        self.noise = (noise * rng.standard_normal((8, h, w, 3))).astype(np.float32)
+        self.light = np.array([-0.5, -0.6, 0.62], np.float32)
+
+    def episode(self, out: np.ndarray, seed: int) -> None:
+        """Renders ``len(out)`` steps of one episode into ``out`` (T, H, W, 3) uint8."""
+        h, w, _ = IMAGE
+        rng = np.random.default_rng(seed)
+        pos = rng.uniform([40, 110], [184, 200], size=(4, 2))
+        vel = rng.uniform(-0.6, 0.6, size=(4, 2))
+        radius = rng.uniform(10, 28, size=4)
+        colour = rng.uniform(40, 230, size=(4, 3)).astype(np.float32)
+        lx, ly, lz = self.light
+        for t in range(len(out)):
+            img = self.background.copy()
+            centres = pos + vel * t
+            for j in np.argsort(centres[:, 1]):  # far (higher up) first
+                (cx, cy), r = centres[j], radius[j]
+                y0, y1 = max(int(cy - r), 0), min(int(cy + r) + 1, h)
+                x0, x1 = max(int(cx - r), 0), min(int(cx + r) + 1, w)
+                if y0 >= y1 or x0 >= x1:
+                    continue
+                dx = (self.xx[y0:y1, x0:x1] - cx) / r
+                dy = (self.yy[y0:y1, x0:x1] - cy) / r
+                d2 = dx * dx + dy * dy
+                nz = np.sqrt(np.maximum(1 - d2, 0))
+                shade = np.clip(dx * lx + dy * ly + nz * lz, 0.15, 1)
+                patch = colour[j] * shade[..., None] + (shade**30 * 120)[..., None]
+                region = img[y0:y1, x0:x1]
+                region[:] = np.where((d2 < 1)[..., None], patch, region)
+            img += self.noise[(t + seed) % len(self.noise)]
+            np.clip(img, 0, 255, out=img)
+            out[t] = img  # float -> uint8 truncation, after clipping
+
+
+def generate(episodes: int, steps: int, seed: int, render_noise: float | None = None) -> Data:
     """Deterministic episodes, written episode by episode into preallocated arrays.
 
     Frames are a cheap gradient pattern shifted per step and episode plus uniform noise in
-    [0, 32), so the full-size set never needs more than one extra episode of temporaries.
+    [0, 32), so the full-size set never needs more than one extra episode of temporaries; with
+    ``render_noise`` they are :class:`Renderer` frames with that much sensor noise instead.
     """
     lengths = np.full(episodes, steps, dtype=np.int64)
     offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
@@ -109,14 +199,18 @@ def generate(episodes: int, steps: int, seed: int) -> Data:
     arrays = {name: np.empty((n, *shape), dtype=dt) for name, dt, _, shape, _ in FIELDS}
     yy, xx = np.mgrid[0 : IMAGE[0], 0 : IMAGE[1]]
     base = np.stack([xx, yy, (xx + yy) // 2], axis=-1).astype(np.uint8)
+    renderer = None if render_noise is None else Renderer(render_noise, seed)
     data = Data(arrays, lengths, offsets)
     for i in range(episodes):
         rng = np.random.default_rng([seed, i])
         ep = data.episode(i)
         length = int(lengths[i])
-        shift = ((np.arange(length) * 3 + i * 17) % 256).astype(np.uint8)
-        np.add(base[None], shift[:, None, None, None], out=ep["rgb"])
-        ep["rgb"] += rng.integers(0, 32, size=ep["rgb"].shape, dtype=np.uint8)
+        if renderer is not None:
+            renderer.episode(ep["rgb"], seed * 100_003 + i)
+        else:
+            shift = ((np.arange(length) * 3 + i * 17) % 256).astype(np.uint8)
+            np.add(base[None], shift[:, None, None, None], out=ep["rgb"])
+            ep["rgb"] += rng.integers(0, 32, size=ep["rgb"].shape, dtype=np.uint8)
         ep["proprio"][:] = np.cumsum(0.01 * rng.standard_normal((length, 8)), axis=0)
         ep["action"][:] = rng.uniform(-1.0, 1.0, (length, 7))
     return data
@@ -152,6 +246,7 @@ class Backend:
         self.lengths: I64 = np.zeros(0, dtype=np.int64)
         self.append_steps_s: float | None = None  # steps/s until the writer is closed
         self.append_fsync_steps_s: float | None = None  # the same, including an fsync of it all
+        self.disk_bytes: int | None = None  # bytes of its files, for on-disk backends
         self.note = ""
 
     def setup(self, directory: Path, data: Data) -> None:
@@ -189,15 +284,32 @@ class H5pyBackend(Backend):
         "chunked": {"chunks": True},
         "gzip": {"compression": "gzip"},
     }
+    # The compressed-rgb case: filters, rgb chunked one step per chunk (see the module doc).
+    FILTERS: ClassVar[dict[str, dict[str, Any]]] = {
+        "gzip": {"compression": "gzip", "compression_opts": 4},
+        "lzf": {"compression": "lzf"},
+    }
 
-    def __init__(self, layout: str) -> None:
+    def __init__(
+        self, layout: str, step_chunks: bool = False, cache_bytes: int | None = None
+    ) -> None:
         super().__init__()
         self.layout = layout
+        self.step_chunks = step_chunks
+        self.cache_bytes = cache_bytes  # HDF5's chunk cache per open dataset (None: default)
+        if step_chunks:
+            self.name = f"h5py {layout}"
+
+    def dataset_kwargs(self, name: str) -> dict[str, Any]:
+        if not self.step_chunks:
+            return self.LAYOUTS[self.layout]
+        kwargs = dict(self.FILTERS[self.layout])
+        kwargs["chunks"] = (1, *IMAGE) if name == "rgb" else True
+        return kwargs
 
     def setup(self, directory: Path, data: Data) -> None:
         self.lengths = data.lengths
-        path = directory / "demos.hdf5"
-        kwargs = self.LAYOUTS[self.layout]
+        path = directory / f"demos-{self.layout}.hdf5"
         start = time.perf_counter()
         with h5py.File(path, "w") as f:
             grp = f.create_group("data")
@@ -205,7 +317,7 @@ class H5pyBackend(Backend):
                 ep = data.episode(i)
                 demo = grp.create_group(f"demo_{i}")
                 for name, _, _, _, h5name in FIELDS:
-                    demo.create_dataset(h5name, data=ep[name], **kwargs)
+                    demo.create_dataset(h5name, data=ep[name], **self.dataset_kwargs(name))
                 demo.attrs["num_samples"] = int(data.lengths[i])
             grp.attrs["total"] = data.steps
         written = time.perf_counter()
@@ -213,7 +325,9 @@ class H5pyBackend(Backend):
         synced = time.perf_counter()
         self.append_steps_s = data.steps / (written - start)
         self.append_fsync_steps_s = data.steps / (synced - start)
-        self.file = h5py.File(path, "r")
+        self.disk_bytes = tree_bytes(path)
+        cache = {} if self.cache_bytes is None else {"rdcc_nbytes": self.cache_bytes}
+        self.file = h5py.File(path, "r", **cache)
         # Dataset handles looked up once (robomimic looks the path up per read: a few us more).
         self.datasets = [
             [self.file[f"data/demo_{i}/{h5name}"] for _, _, _, _, h5name in FIELDS]
@@ -223,7 +337,13 @@ class H5pyBackend(Backend):
         kind = {h5py.h5d.CONTIGUOUS: "contiguous", h5py.h5d.CHUNKED: "chunked"}.get(layout, "?")
         chunks = self.datasets[0][0].chunks
         self.note = f"{kind} layout" + (f", rgb chunks {chunks}" if chunks else "")
-        if self.layout == "gzip":
+        if self.step_chunks:
+            cache_bytes = self.datasets[0][0].id.get_access_plist().get_chunk_cache()[1]
+            self.note += (
+                f", {self.layout} on every field, chunk cache {cache_bytes / 2**20:g} MiB per "
+                "dataset (decoded chunks that later windows re-read)"
+            )
+        elif self.layout == "gzip":
             self.note += ", gzip"
 
     def gather(self, episodes: I64, starts: I64, window: int) -> Batch:
@@ -244,15 +364,23 @@ class LifdBackend(Backend):
     on_disk = True
     optional = True
 
-    def __init__(self, module: Any) -> None:
+    def __init__(self, module: Any, rgb_compression: str | None = None) -> None:
         super().__init__()
         self.module = module
+        self.rgb_compression = rgb_compression
+        if rgb_compression is not None:
+            self.name = f"lifd {rgb_compression}"
 
     def setup(self, directory: Path, data: Data) -> None:
         self.lengths = data.lengths
         store_cls, field_cls = self.module.EpisodeStore, self.module.Field
-        path = str(directory / "lifd_store")
-        schema = [field_cls(name, dt, shape) for name, _, dt, shape, _ in FIELDS]
+        path = str(directory / f"lifd_store_{self.rgb_compression or 'raw'}")
+        schema = [
+            field_cls(name, dt, shape)
+            if name != "rgb" or self.rgb_compression is None
+            else field_cls(name, dt, shape, compression=self.rgb_compression)
+            for name, _, dt, shape, _ in FIELDS
+        ]
         start = time.perf_counter()
         store = store_cls.create(path, schema)
         for i in range(len(data.lengths)):
@@ -268,8 +396,11 @@ class LifdBackend(Backend):
         synced = time.perf_counter()
         self.append_steps_s = data.steps / (written - start)
         self.append_fsync_steps_s = data.steps / (synced - start)
+        self.disk_bytes = tree_bytes(Path(path))
         self.reader = store_cls.open(path)
         self.note = "lifd.data.EpisodeStore, on disk"
+        if self.rgb_compression is not None:
+            self.note += f", rgb {self.rgb_compression} (one chunk per step)"
 
     def gather(self, episodes: I64, starts: I64, window: int) -> Batch:
         w = self.reader.gather_windows(episodes, starts, window, NAMES)
@@ -323,6 +454,7 @@ class TorchrlBackend(Backend):
         synced = time.perf_counter()
         self.append_steps_s = data.steps / (written - start)
         self.append_fsync_steps_s = data.steps / (synced - start)
+        self.disk_bytes = tree_bytes(scratch)
         self.note = "LazyMemmapStorage, storage[flat step indices] of the given windows"
 
     def gather(self, episodes: I64, starts: I64, window: int) -> Batch:
@@ -408,6 +540,13 @@ def lifd_backend() -> tuple[Backend | None, str]:
 
 # --------------------------------------------------------------------------------------------
 # helpers
+
+
+def tree_bytes(path: Path) -> int:
+    """Bytes of a file, or of every file under a directory."""
+    if path.is_file():
+        return path.stat().st_size
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
 def fsync_tree(path: Path) -> None:
@@ -541,6 +680,26 @@ def main() -> None:
         "robomimic --compress",
     )
     parser.add_argument(
+        "--compressed",
+        action="store_true",
+        help="the compressed-rgb case: rendered frames; lifd raw and lz4 against h5py gzip and "
+        "lzf (see the module doc)",
+    )
+    parser.add_argument(
+        "--noise",
+        type=float,
+        default=2.0,
+        help="--compressed: sensor noise of the rendered frames, in grey levels (0: a clean "
+        "render)",
+    )
+    parser.add_argument(
+        "--h5-chunk-cache",
+        type=float,
+        default=None,
+        help="--compressed: HDF5 chunk cache per open dataset in MiB (default: HDF5's, 8 MiB in "
+        "HDF5 2.0); it holds decoded frames, so it helps while the data fits in it",
+    )
+    parser.add_argument(
         "--drop-cache",
         action="store_true",
         help="as root: sync and drop the page cache before every on-disk timing (no-op otherwise)",
@@ -550,16 +709,28 @@ def main() -> None:
         args.episodes, args.steps = 20, 50
 
     ours, skip_note = lifd_backend()
-    trl, trl_note = torchrl_modules()
+    trl, trl_note = (None, "") if args.compressed else torchrl_modules()
     print(machine())
     print(versions(trl))
 
-    backends: list[Backend] = [H5pyBackend(args.h5_layout), NumpyBackend()]
-    if ours is not None:
-        backends.append(ours)
-    if trl is not None:
-        trl_backend = TorchrlBackend(trl, args.batch, args.window)
-        backends += [trl_backend, TorchrlSliceBackend(trl_backend)]
+    backends: list[Backend]
+    if args.compressed:
+        # h5py gzip first: every ratio column is against the first backend.
+        cache = None if args.h5_chunk_cache is None else int(args.h5_chunk_cache * 2**20)
+        backends = [
+            H5pyBackend("gzip", True, cache),
+            H5pyBackend("lzf", True, cache),
+            NumpyBackend(),
+        ]
+        if ours is not None:
+            backends += [ours, LifdBackend(ours.module, "lz4")]  # type: ignore[attr-defined]
+    else:
+        backends = [H5pyBackend(args.h5_layout), NumpyBackend()]
+        if ours is not None:
+            backends.append(ours)
+        if trl is not None:
+            trl_backend = TorchrlBackend(trl, args.batch, args.window)
+            backends += [trl_backend, TorchrlSliceBackend(trl_backend)]
 
     parent = args.dir
     if parent is not None:
@@ -567,7 +738,9 @@ def main() -> None:
     workdir = Path(tempfile.mkdtemp(prefix="bench_buffer-", dir=parent))
     try:
         start = time.perf_counter()
-        data = generate(args.episodes, args.steps, args.seed)
+        data = generate(
+            args.episodes, args.steps, args.seed, args.noise if args.compressed else None
+        )
         t_gen = time.perf_counter() - start
         window_bytes = args.window * sum(
             int(np.prod(shape)) * np.dtype(dt).itemsize for _, dt, _, shape, _ in FIELDS
@@ -577,6 +750,11 @@ def main() -> None:
             f"{data.nbytes / 2**30:.2f} GiB (rgb u8 {IMAGE}, proprio f32 (8,), action f32 (7,)); "
             f"generated in {t_gen:.1f} s"
         )
+        if args.compressed:
+            print(
+                f"rgb: rendered frames (shaded wall and floor, 4 lit moving spheres) + Gaussian "
+                f"noise sigma={args.noise:g} grey levels"
+            )
         usage = shutil.disk_usage(workdir)
         print(f"files: {workdir} ({usage.free / 2**30:.0f} GiB free there)")
         print(
@@ -634,9 +812,11 @@ def main() -> None:
         n_windows = args.batches * args.batch
         rate = {name: n_windows / t for name, t in best.items()}
         w = max(8, *(len(b.name) + 1 for b in ready))
+        first = ready[0].name
         header = (
-            f"{'backend':<{w}}{'append steps/s':>16}{'+fsync':>10}{'MiB/s':>8}"
-            f"{'windows/s':>11}{'GiB/s':>8}{'vs h5py':>9}{'vs numpy':>10}  notes"
+            f"{'backend':<{w}}{'disk MiB':>10}{'ratio':>7}{'append steps/s':>16}{'+fsync':>10}"
+            f"{'MiB/s':>8}{'windows/s':>11}{'GiB/s':>8}{'vs ' + first:>{len(first) + 5}}"
+            f"{'vs numpy':>10}  notes"
         )
         print()
         print(header)
@@ -645,14 +825,18 @@ def main() -> None:
         for b in ready:
             r = rate[b.name]
             mib = None if b.append_steps_s is None else b.append_steps_s * step_bytes / 2**20
+            disk = None if b.disk_bytes is None else b.disk_bytes / 2**20
+            ratio = None if b.disk_bytes is None else data.nbytes / b.disk_bytes
             print(
-                f"{b.name:<{w}}{fmt(b.append_steps_s):>16}{fmt(b.append_fsync_steps_s):>10}"
+                f"{b.name:<{w}}{fmt(disk):>10}{fmt(ratio, '.2f'):>7}"
+                f"{fmt(b.append_steps_s):>16}{fmt(b.append_fsync_steps_s):>10}"
                 f"{fmt(mib):>8}{r:>11,.0f}{r * window_bytes / 2**30:>8.2f}"
-                f"{r / rate['h5py']:>8.2f}x{r / rate['numpy']:>9.2f}x  {b.note}"
+                f"{r / rate[first]:>{len(first) + 4}.2f}x{r / rate['numpy']:>9.2f}x  {b.note}"
             )
         print(
             "\nappend: steps/s from create to the writer closed (page cache), '+fsync' until all "
-            "its files are fsynced; windows/s: best repetition"
+            "its files are fsynced; windows/s: best repetition; disk MiB: all its files; ratio: "
+            "raw data bytes / disk bytes"
         )
         for b in ready:
             b.close()

@@ -26,6 +26,7 @@ from lifd.data.hdf5 import FILE_ATTR_LIMIT, export_hdf5, import_hdf5
 from lifd.errors import (
     InvalidInputError,
     LifdError,
+    NonFiniteError,
     StoreIOError,
     StoreStateError,
     UnknownFieldError,
@@ -363,8 +364,8 @@ def test_import_nan_refused_then_allowed(tmp_path: Path) -> None:
         f["data/demo_1/obs/ee-pos"][...] = ee
 
     path = make_file(tmp_path / "f.hdf5", n=3, edit=edit)
-    # (The core raises InvalidInputError for NaN in a field; NonFiniteError would also match.)
-    with pytest.raises(InvalidInputError, match="demo_1") as err:
+    # NaN in a field that forbids it is a NonFiniteError (an InvalidInputError).
+    with pytest.raises(NonFiniteError, match="demo_1") as err:
         import_hdf5(path, tmp_path / "store", progress=False)
     assert "obs_ee_pos" in str(err.value)
     assert not (tmp_path / "store").exists()  # the partial store (demo_0) was removed

@@ -151,6 +151,7 @@ def import_hdf5(
         InvalidInputError: ``src`` is not HDF5, has no ``data`` group or no demos, or its demos
             are inconsistent or hold a dtype the store cannot hold; the message names the demo
             and the key.
+        NonFiniteError: NaN in a float dataset without ``allow_nan`` (named by demo and key).
         StoreStateError: ``dst`` is a non-empty directory.
     """
     h5py = _h5py()
