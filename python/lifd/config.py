@@ -350,9 +350,9 @@ class TeacherConfig(ConfigSection):
     num_queries: int = 64
     # L_agg: aggregator blocks, each cross- then self-attention (DESIGN: 4).
     depth: int = 4
-    # Attention heads (ours); must divide encoder.lst_dim.
+    # Attention heads (ours); must divide encoder.lst_dim. The blocks are exactly eq. 12:
+    # cross-attention then self-attention, each pre-norm with a residual, no feed-forward.
     num_heads: int = 8
-    mlp_ratio: float = 4.0
     # Hidden width of the online predictor MLP h_phi (ours, BYOL-style).
     predictor_hidden: int = 512
     # Training views, anchor (the policy camera) first; n = len(view_names) = 7 (paper
@@ -375,7 +375,7 @@ class TeacherConfig(ConfigSection):
         return self.view_names[0]
 
     def _validate(self) -> None:
-        self._positive("num_queries", "depth", "num_heads", "mlp_ratio", "predictor_hidden")
+        self._positive("num_queries", "depth", "num_heads", "predictor_hidden")
         self._require(
             len(self.view_names) >= 2, "view_names", "must name the anchor and >= 1 support view"
         )
