@@ -15,7 +15,6 @@ Output folder: ``metrics.jsonl``, ``ckpt-*/`` (resumable), and at the end ``enco
 from __future__ import annotations
 
 import json
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -37,6 +36,7 @@ from lifd.train.checkpoint import (
     save_checkpoint,
     save_tensors_atomic,
 )
+from lifd.train.schedule import warmup_cosine
 
 __all__ = ["LookRun", "evaluate_look", "synthetic_source", "train_look"]
 
@@ -123,18 +123,6 @@ def synthetic_source(config: LifdConfig, batch_size: int, views: int) -> BatchSo
     return batch
 
 
-def _schedule(config: LifdConfig, steps: int) -> Callable[[int], float]:
-    warmup = min(config.train.warmup_steps, max(steps // 10, 1))
-
-    def factor(step: int) -> float:
-        if step < warmup:
-            return (step + 1) / warmup
-        progress = (step - warmup) / max(steps - warmup, 1)
-        return 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
-
-    return factor
-
-
 def train_look(
     config: LifdConfig,
     out_dir: str | Path,
@@ -190,7 +178,7 @@ def train_look(
     params = list(encoder.adaptation_parameters())
     encoder.to(device).train()
     optim = torch.optim.AdamW(params, lr=config.train.lr, weight_decay=config.train.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(optim, _schedule(config, steps))
+    sched = torch.optim.lr_scheduler.LambdaLR(optim, warmup_cosine(config, steps))
 
     start, resumed_from, before = 0, None, None
     ckpt_path = latest_checkpoint(out) if resume else None
