@@ -1,0 +1,275 @@
+"""Imagine end to end: step / loss / sample, both samplers, ablations, seeds, a tiny overfit."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+import torch.nn.functional as F  # noqa: N812
+
+from lifd.config import AblationConfig, apply_overrides, preset
+from lifd.errors import InvalidInputError, ShapeError
+from lifd.imagine.model import Imagine, ImagineContext
+
+BASE = preset("tiny")
+D, N, M = BASE.d, BASE.num_tokens, BASE.teacher.num_queries
+
+
+def with_ablation(**flags):
+    return dataclasses.replace(BASE, ablation=AblationConfig(**flags))
+
+
+def randn(*shape, seed=0):
+    return torch.randn(*shape, generator=torch.Generator().manual_seed(seed))
+
+
+def make(cfg=BASE, seed=0):
+    torch.manual_seed(seed)
+    model = Imagine(cfg)
+    with torch.no_grad():  # visibly u-dependent FiLM (the init is near the identity)
+        model.fusion.film.weight.normal_(std=0.3)
+    return model.eval()
+
+
+def context(model, b=2, seed=0):
+    with torch.no_grad():
+        _, ctx = model.step(randn(b, N, D, seed=seed), randn(b, N, D, seed=seed + 1).tanh())
+    return ctx
+
+
+def gen(seed=0):
+    return torch.Generator().manual_seed(seed)
+
+
+def test_step_carries_the_memory():
+    model = make()
+    lst = randn(2, N, D)
+    m1, ctx1 = model.step(lst)
+    assert m1.shape == ctx1.lst.shape == ctx1.readout.shape == (2, N, D)
+    m2, ctx2 = model.step(lst, m1)
+    assert not torch.equal(m1, m2)
+    assert not torch.equal(ctx1.readout, ctx2.readout)
+    assert not model.initial_memory(3).any()
+    reset = model.reset_memory(m2, torch.tensor([True, False]))
+    assert not reset[0].any()
+    assert torch.equal(reset[1], m2[1])
+
+
+def test_loss_reaches_every_module():
+    model = make().train()
+    lst = randn(3, N, D)
+    _memory, ctx = model.step(lst, randn(3, N, D, seed=1).tanh())
+    loss = model.loss(ctx.lst, ctx.readout, randn(3, M, D, seed=2), generator=gen())
+    assert loss.ndim == 0
+    assert torch.isfinite(loss)
+    loss.backward()
+    for name, p in model.named_parameters():
+        if name == "fusion.null":
+            continue  # only dropped samples reach it (tested below)
+        assert p.grad is not None, name
+        assert p.grad.abs().sum() > 0, name
+
+
+def test_loss_is_reproducible_and_dropout_only_in_training():
+    model = make().train()
+    ctx, target = context(model, 4), randn(4, M, D, seed=5)
+    a = model.loss(ctx.lst, ctx.readout, target, generator=gen(1))
+    b = model.loss(ctx.lst, ctx.readout, target, generator=gen(1))
+    assert a.item() == b.item()
+    # The dropped rows see the null condition: a batch loss with rows [drop, keep] is the mean
+    # of the two single-row losses, one computed on the null condition.
+    u, noise = torch.tensor([0.3, 0.6]), randn(2, M, D, seed=6)
+    kw = {"u": u, "noise": noise}
+    mixed = model.loss(
+        ctx.lst[:2], ctx.readout[:2], target[:2], drop_mask=torch.tensor([True, False]), **kw
+    )
+    dit, fusion = model.dit, model.fusion
+    temb = model.time(u)
+    xu = (1 - u[:, None, None]) * noise + u[:, None, None] * target[:2]
+    cond = fusion(ctx.lst[:2], ctx.readout[:2], u, temb)
+    cond = torch.stack([fusion.null, cond[1]])
+    expected = F.mse_loss(dit(xu, temb, cond), target[:2] - noise)
+    torch.testing.assert_close(mixed, expected, atol=1e-5, rtol=1e-5)
+    mixed.backward()
+    assert model.fusion.null.grad is not None
+    assert model.fusion.null.grad.abs().sum() > 0
+    # Eval mode draws no dropout: the loss equals the explicit no-drop loss.
+    model.eval()
+    none = model.loss(ctx.lst[:2], ctx.readout[:2], target[:2], **kw)
+    kept = model.loss(
+        ctx.lst[:2], ctx.readout[:2], target[:2], drop_mask=torch.tensor([False, False]), **kw
+    )
+    assert none.item() == kept.item()
+
+
+@pytest.mark.parametrize(
+    "flags",
+    [{}, {"no_cfg": True}, {"no_anchor": True}, {"no_memory": True}],
+    ids=["full", "no_cfg", "no_anchor", "no_memory"],
+)
+def test_fast_sampler_equals_the_naive_one(flags):
+    model = make(with_ablation(**flags))
+    ctx = context(model)
+    for steps in (1, 7):
+        fast = model.sample(ctx, steps, generator=gen(3))
+        naive = model.sample_naive(ctx, steps, generator=gen(3))
+        assert fast.shape == (2, M, D)
+        torch.testing.assert_close(fast, naive, atol=1e-5, rtol=1e-5)
+    if not flags:
+        for w in (0.0, 3.0):
+            torch.testing.assert_close(
+                model.sample(ctx, 5, w, generator=gen(4)),
+                model.sample_naive(ctx, 5, w, generator=gen(4)),
+                atol=1e-5,
+                rtol=1e-5,
+            )
+
+
+def test_sampling_is_reproducible_from_a_seed():
+    model = make()
+    ctx = context(model)
+    a = model.sample(ctx, 4, generator=gen(7))
+    b = model.sample(ctx, 4, generator=gen(7))
+    c = model.sample(ctx, 4, generator=gen(8))
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert not torch.allclose(a, c)
+    noise = randn(2, M, D, seed=9)
+    torch.testing.assert_close(model.sample(ctx, 4, noise=noise), model.sample(ctx, 4, noise=noise))
+    assert model.sample(ctx, 2).requires_grad is False
+
+
+def test_cfg_is_the_eq15_combination_of_the_two_fields():
+    model = make()
+    ctx = context(model)
+    x0 = randn(2, M, D, seed=2)
+    # One Euler step from u = 0 is X_0 + v_cfg(X_0, 0).
+    one = model.sample(ctx, 1, 1.5, noise=x0)
+    u = torch.zeros(2)
+    temb = model.time(u)
+    with torch.no_grad():
+        v_c = model.velocity(x0, u, ctx)
+        v_u = model.dit(x0, temb, model.fusion.null_condition(2))
+    torch.testing.assert_close(one, x0 + v_c + 1.5 * (v_c - v_u), atol=1e-5, rtol=1e-5)
+
+
+def test_no_cfg_changes_only_the_inference_weight():
+    full, ablated = make(), make(with_ablation(no_cfg=True))
+    ablated.load_state_dict(full.state_dict())
+    ctx = context(full)
+    torch.testing.assert_close(
+        ablated.sample(ctx, 5, generator=gen(1)), full.sample(ctx, 5, 0.0, generator=gen(1))
+    )
+    assert not torch.allclose(full.sample(ctx, 5, generator=gen(1)), ablated.sample(ctx, 5))
+    with pytest.raises(InvalidInputError, match="no_cfg"):
+        ablated.sample(ctx, 5, 1.5)
+    # Training is untouched: the same loss, condition dropout included.
+    full.train()
+    ablated.train()
+    target = randn(2, M, D, seed=3)
+    same = full.loss(ctx.lst, ctx.readout, target, generator=gen(2))
+    assert same.item() == ablated.loss(ctx.lst, ctx.readout, target, generator=gen(2)).item()
+
+
+def test_no_memory_ignores_memory_and_no_anchor_ignores_the_view():
+    lst, other = randn(2, N, D), randn(2, N, D, seed=5)
+    readout, other_readout = randn(2, N, D, seed=1), randn(2, N, D, seed=6)
+    model = make(with_ablation(no_memory=True))
+    a = model.sample(ImagineContext(lst, readout), 3, generator=gen(1))
+    b = model.sample(ImagineContext(lst, other_readout), 3, generator=gen(1))
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert not torch.allclose(a, model.sample(ImagineContext(other, readout), 3, generator=gen(1)))
+    model = make(with_ablation(no_anchor=True))
+    a = model.sample(ImagineContext(lst, readout), 3, generator=gen(1))
+    b = model.sample(ImagineContext(other, readout), 3, generator=gen(1))
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert not torch.allclose(
+        a, model.sample(ImagineContext(lst, other_readout), 3, generator=gen(1))
+    )
+    # Only alpha changed: with the full model's weights, no_memory's condition is FiLM_vis.
+    full = make()
+    ablated = make(with_ablation(no_memory=True))
+    ablated.load_state_dict(full.state_dict())
+    u = torch.rand(2)
+    temb = full.time(u)
+    g_vis, b_vis, _, _ = full.fusion.film_params(temb)
+    film_vis = (1 + g_vis[:, None]) * full.fusion.proj_vis(lst) + b_vis[:, None]
+    torch.testing.assert_close(ablated.fusion(lst, readout, u, temb), film_vis)
+
+
+def test_film_only_reads_the_condition_out_deterministically():
+    model = make(with_ablation(film_only=True)).train()
+    assert model.dit is None
+    assert model.readout is not None
+    ctx, target = context(model), randn(2, M, D, seed=4)
+    out = model.sample(ctx, generator=gen(1))
+    torch.testing.assert_close(out, model.sample(ctx, 3, generator=gen(2)), rtol=0, atol=0)
+    assert out.shape == (2, M, D)
+    loss = model.loss(ctx.lst, ctx.readout, target, generator=gen(0))
+    torch.testing.assert_close(loss, F.mse_loss(out, target))
+    loss.backward()
+    for name, p in model.named_parameters():
+        if name.startswith(("memory.", "fusion.null")):
+            continue  # the context was computed without gradient; no dropout without CFG
+        assert p.grad is not None, name
+        assert p.grad.abs().sum() > 0, name
+    with pytest.raises(InvalidInputError, match="film_only"):
+        model.velocity(randn(2, M, D), torch.rand(2), ctx)
+
+
+def test_bad_shapes_name_the_argument():
+    model = make()
+    with pytest.raises(ShapeError, match="lst"):
+        model.step(randn(2, N - 1, D))
+    with pytest.raises(ShapeError, match="memory"):
+        model.step(randn(2, N, D), randn(3, N, D))
+    ctx = context(model)
+    with pytest.raises(ShapeError, match="target"):
+        model.loss(ctx.lst, ctx.readout, randn(2, M + 1, D))
+    with pytest.raises(ShapeError, match="readout"):
+        model.loss(ctx.lst, ctx.readout[:1], randn(2, M, D))
+    with pytest.raises(ShapeError, match=r"context\.readout"):
+        model.sample(ImagineContext(ctx.lst, ctx.readout[:, :3]))
+    with pytest.raises(ShapeError, match="noise"):
+        model.sample(ctx, 2, noise=randn(2, M, D + 1))
+    with pytest.raises(ShapeError, match="u"):
+        model.loss(ctx.lst, ctx.readout, randn(2, M, D), u=torch.rand(3))
+    with pytest.raises(InvalidInputError, match="steps"):
+        model.sample(ctx, 0)
+
+
+def test_tiny_overfit_lowers_the_loss_and_samples_approach_the_targets():
+    # Smaller than tiny (N = 16, d = 32, M = 8) so that a few hundred steps stay fast.
+    cfg = apply_overrides(
+        BASE,
+        [
+            "encoder.image_size=56",
+            "encoder.lst_dim=32",
+            "teacher.num_queries=8",
+            "imagine.time_embed_dim=32",
+        ],
+    )
+    torch.manual_seed(0)
+    model = Imagine(cfg).train()
+    g = gen(0)
+    lst = torch.randn(4, cfg.num_tokens, cfg.d, generator=g)
+    targets = torch.randn(4, cfg.teacher.num_queries, cfg.d, generator=g)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3, foreach=True)
+    losses = []
+    for _ in range(300):
+        _, ctx = model.step(lst)
+        loss = model.loss(ctx.lst, ctx.readout, targets, generator=g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    first, last = sum(losses[:20]) / 20, sum(losses[-20:]) / 20
+    assert last < 0.6 * first
+    model.eval()
+    with torch.no_grad():
+        _, ctx = model.step(lst)
+    out = model.sample(ctx, generator=gen(1))
+    cos = F.cosine_similarity(out, targets, dim=-1).mean()
+    cos_wrong = F.cosine_similarity(out, targets.roll(1, dims=0), dim=-1).mean()
+    assert float(cos) > 0.5, float(cos)
+    assert float(cos) > float(cos_wrong) + 0.4
