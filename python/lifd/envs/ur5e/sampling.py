@@ -155,18 +155,18 @@ def _sample_lighting(rng: np.random.Generator, vary: bool) -> Lighting:
     if not vary:
         return Lighting(
             (-0.192, 0.192, -0.962),
-            (0.65, 0.65, 0.65),
-            (0.2, 0.2, 0.2),
+            (0.6, 0.6, 0.6),
             (0.15, 0.15, 0.15),
+            (0.12, 0.12, 0.12),
             (0.62, 0.5, 0.38, 1.0),
         )
     az = float(rng.uniform(0.0, 2 * math.pi))
     el = math.radians(float(rng.uniform(50.0, 85.0)))
     direction = -np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
     tint = 1.0 + rng.uniform(-0.08, 0.08, size=3)
-    key = float(rng.uniform(0.45, 0.85)) * tint
-    amb = float(rng.uniform(0.1, 0.3))
-    fill = float(rng.uniform(0.0, 0.3))
+    key = float(rng.uniform(0.4, 0.75)) * tint
+    amb = float(rng.uniform(0.08, 0.25))
+    fill = float(rng.uniform(0.0, 0.25))
     table = np.clip(np.array([0.62, 0.5, 0.38]) + rng.uniform(-0.07, 0.07, size=3), 0.0, 1.0)
 
     def t3(v: FloatArray) -> tuple[float, float, float]:

@@ -474,6 +474,7 @@ class TaskWorld:
         fill_dir = np.array([-light.key_dir[0], -light.key_dir[1], light.key_dir[2]])
         m.light_dir[fill] = fill_dir / np.linalg.norm(fill_dir)
         m.light_diffuse[fill] = light.fill_diffuse
+        m.light_specular[[key, fill]] = 0.1  # faint highlights: the top view is not washed out
         m.geom_rgba[self.geom_id("table")] = light.table_rgba
 
     def _set_geom(
