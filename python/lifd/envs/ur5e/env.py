@@ -335,8 +335,8 @@ class UR5eTabletopEnv(gym.Env[Obs, npt.NDArray[np.float32]]):
         """Render rig cameras of the current state with depth and their cameras' geometry.
 
         Args:
-            cameras: camera names; None is the six training views other than ``front`` plus
-                ``front`` first, i.e. the whole rig in `lifd.envs.cameras.VIEW_NAMES` order.
+            cameras: camera names; None is the whole rig in `lifd.envs.cameras.VIEW_NAMES`
+                order (``front`` first, here at the training views' size).
             segmentation: also the geom-id pass.
             width: image width (default: the scene config's ``view_size``).
             height: image height.
