@@ -149,8 +149,10 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
-    # BLAS threads only add latency to the tiny products of the tick
+    # BLAS threads only add latency to the tiny products of the tick, and a short GIL switch
+    # interval lets the tick thread in quickly when a session thread holds the GIL
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    sys.setswitchinterval(0.0005)
     from lifd.control.sim_server import SimServer
 
     cfg = config_from_args(args)

@@ -511,6 +511,9 @@ class Controller:
 
     def _tick(self) -> None:
         t0 = time.perf_counter()
+        # the tick's time is the timestamp it publishes, so a program's "consumed at" stamp
+        # equals the timestamp of the package that reports it
+        self.ticks += 1
         while True:
             try:
                 action = self._actions.get_nowait()
@@ -534,7 +537,6 @@ class Controller:
             motion.step(dt)
             arm.physics_step(motion.r, motion.rd, motion.rdd)
         arm.settle(motion.r, motion.rd, motion.rdd)
-        self.ticks += 1
         self._exec_time = time.perf_counter() - t0
         snap = self._snapshot()
         self.latest = snap

@@ -166,7 +166,12 @@ class _Output:
         self.getters: list[Getter] = [OUTPUT_GETTERS[n] for n in recipe.names]
         self.frequency = min(frequency, rate)
         self.rate = rate
-        self.acc = rate  # the first tick after S sends
+        self.acc = 0.0
+        self.restart()
+
+    def restart(self) -> None:
+        """The first tick after this sends, then one every rate / frequency ticks."""
+        self.acc = self.rate - self.frequency
 
     def due(self) -> bool:
         self.acc += self.frequency
@@ -197,7 +202,7 @@ class RtdeSession:
         self._lock = threading.Lock()
         self._pending = b""
         self._closed = False
-        self._start_time = 0.0
+        self._start_tick = 0
         self._outputs_due = 0
         self._held: list[bytes] = []
         self._inputs_seen = 0
@@ -230,7 +235,7 @@ class RtdeSession:
         if not self._lock.acquire(blocking=False):
             return False
         try:
-            if self._closed:
+            if self._closed or not self.started:
                 return False
             if self._pending:
                 n = self.sock.send(self._pending, socket.MSG_DONTWAIT)
@@ -258,9 +263,10 @@ class RtdeSession:
             return
         f = self.server.faults
         self._outputs_due += 1
-        if f.silence_after is not None:
-            quiet = snap.timestamp - self._start_time - f.silence_after
-            if 0.0 <= quiet < f.silence_for:
+        if f.silence_after is not None:  # counted in whole ticks, so it is exact
+            dt = self.server.controller.tick_dt
+            quiet = snap.tick - self._start_tick - round(f.silence_after / dt)
+            if quiet >= 0 and (math.isinf(f.silence_for) or quiet < round(f.silence_for / dt)):
                 return
         if self.server.silent_until > time.monotonic():
             return
@@ -315,9 +321,10 @@ class RtdeSession:
     def _on_version(self, payload: bytes) -> None:
         requested = w.decode_protocol_version_request(payload)
         ok = requested in (1, 2) and not (requested == 2 and self.server.faults.reject_v2)
+        # anything sent before the acceptance still follows the old version's layout
+        self._reply("V", T.REQUEST_PROTOCOL_VERSION, w.encode_accepted(ok))
         if ok:
             self.version = requested
-        self._reply("V", T.REQUEST_PROTOCOL_VERSION, w.encode_accepted(ok))
 
     def _on_urcontrol(self, payload: bytes) -> None:
         v = self.server.controller.config.controller_version
@@ -382,16 +389,17 @@ class RtdeSession:
         ok = not self.output_invalid
         if ok:
             if self.output is not None:
-                self.output.acc = self.output.rate
-            self._start_time = self.server.controller.latest.timestamp
+                self.output.restart()
+            self._start_tick = self.server.controller.latest.tick
             if self.server.faults.data_before_start_ack and self.output is not None:
                 self._send(self.output.encode(self.server.controller.latest))
             self.started = True
         self._reply("S", T.CONTROL_PACKAGE_START, w.encode_accepted(ok))
 
     def _on_pause(self, payload: bytes) -> None:
-        was = self.started
-        self.started = False
+        with self._lock:  # no output package may follow the acknowledgement
+            was = self.started
+            self.started = False
         if was and self.server.faults.data_before_pause_ack and self.output is not None:
             self._send(self.output.encode(self.server.controller.latest))
         self._reply("P", T.CONTROL_PACKAGE_PAUSE, w.encode_accepted(True))
@@ -821,18 +829,29 @@ class SimServer:
     # -- helpers for other threads --
 
     def call(self, fn: Callable[[Controller], R], timeout: float = 2.0) -> R | None:
-        """Run ``fn(controller)`` on the tick thread and return its result (None on timeout)."""
+        """Run ``fn(controller)`` on the tick thread and return its result (None on timeout).
+
+        Returns after the snapshot of that tick is published, so what RTDE sends next
+        already shows the effect.
+        """
         done = threading.Event()
         box: list[R] = []
+
+        tick = [0]
 
         def action(c: Controller) -> None:
             try:
                 box.append(fn(c))
             finally:
+                tick[0] = c.ticks
                 done.set()
 
         self.controller.submit(action)
+        end = time.monotonic() + timeout
         done.wait(timeout)
+        # return once the tick's snapshot (what RTDE sends next) shows the result
+        while self.controller.latest.tick < tick[0] and time.monotonic() < end:
+            time.sleep(0.0005)
         return box[0] if box else None
 
     def silence(self, seconds: float) -> None:
@@ -849,6 +868,7 @@ class SimServer:
                 "version": s.version,
                 "started": s.started,
                 "output": list(s.output.recipe.names) if s.output else None,
+                "frequency": s.output.frequency if s.output else None,
                 "inputs": {k: list(r.names) for k, r in s.inputs.items()},
                 **vars(s.stats),
             }
