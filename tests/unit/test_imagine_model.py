@@ -136,7 +136,9 @@ def test_sampling_is_reproducible_from_a_seed():
     assert not torch.allclose(a, c)
     noise = randn(2, M, D, seed=9)
     torch.testing.assert_close(model.sample(ctx, 4, noise=noise), model.sample(ctx, 4, noise=noise))
-    assert model.sample(ctx, 2).requires_grad is False
+    out = model.sample(ctx, 2)
+    assert not out.requires_grad
+    assert not out.is_inference()  # usable as an input to modules that train
 
 
 def test_cfg_is_the_eq15_combination_of_the_two_fields():

@@ -190,7 +190,7 @@ def euler_integrate(field: Velocity, x0: Tensor, steps: int) -> Tensor:
     state = x0.to(torch.float64)
     x = x0
     for j in range(steps):
-        state = state + h * field(x, j, j / steps).to(torch.float64)
+        state = state.add(field(x, j, j / steps).to(torch.float64), alpha=h)
         x = state.to(x0.dtype)
     return x
 

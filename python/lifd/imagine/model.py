@@ -192,7 +192,6 @@ class Imagine(nn.Module):
     # Inference
     # ------------------------------------------------------------------------------------------
 
-    @torch.no_grad()
     def sample(
         self,
         context: ImagineContext,
@@ -213,16 +212,49 @@ class Imagine(nn.Module):
             noise: (B, M, d) start ``X_0`` instead of drawing it.
 
         Returns:
-            (B, M, d) ``S_hat_t``, without gradient.
+            (B, M, d) ``S_hat_t``, without gradient (computed in inference mode, returned as an
+            ordinary tensor).
         """
         b = self._check_context(context)
-        if self.readout is not None:
-            return self._film_readout(context.lst, context.readout)
-        assert self.dit is not None
-        dit = self.dit
         j_steps, w = self._sampling_args(steps, cfg_weight)
-        x0 = self._start_noise(b, context.lst, generator, noise)
-        fusion = self.fusion
+        with torch.inference_mode():
+            if self.readout is not None:
+                out = self._film_readout(context.lst, context.readout)
+            else:
+                x0 = self._start_noise(b, context.lst, generator, noise)
+                out = self._sample_fast(context, x0, j_steps, w)
+        return out.clone()
+
+    def sample_naive(
+        self,
+        context: ImagineContext,
+        steps: int | None = None,
+        cfg_weight: float | None = None,
+        *,
+        generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
+    ) -> Tensor:
+        """The reference sampler: the same result as :meth:`sample`, computed the plain way.
+
+        Every step evaluates eq. 4 from ``T_t`` and ``m_bar_t`` (FiLM projections included),
+        every block projects its own keys and values, and the conditional and unconditional
+        fields are two separate passes. Arguments and result as :meth:`sample` (also in
+        inference mode, so that the benchmark compares the algorithms only).
+        """
+        b = self._check_context(context)
+        j_steps, w = self._sampling_args(steps, cfg_weight)
+        with torch.inference_mode():
+            if self.readout is not None:
+                out = self._film_readout(context.lst, context.readout)
+            else:
+                x0 = self._start_noise(b, context.lst, generator, noise)
+                out = self._sample_naive(context, x0, j_steps, w)
+        return out.clone()
+
+    def _sample_fast(self, context: ImagineContext, x0: Tensor, j_steps: int, w: float) -> Tensor:
+        assert self.dit is not None
+        dit, fusion = self.dit, self.fusion
+        b = x0.shape[0]
         grid = euler_grid(j_steps).to(device=x0.device, dtype=x0.dtype)  # (J,)
         temb = self.time(grid)  # (J, d)
         mods = dit.modulations(temb)  # (J, 4L+2, d)
@@ -252,29 +284,10 @@ class Imagine(nn.Module):
 
         return euler_integrate(field, x0, j_steps)
 
-    @torch.no_grad()
-    def sample_naive(
-        self,
-        context: ImagineContext,
-        steps: int | None = None,
-        cfg_weight: float | None = None,
-        *,
-        generator: torch.Generator | None = None,
-        noise: Tensor | None = None,
-    ) -> Tensor:
-        """The reference sampler: the same result as :meth:`sample`, computed the plain way.
-
-        Every step evaluates eq. 4 from ``T_t`` and ``m_bar_t`` (FiLM projections included),
-        every block projects its own keys and values, and the conditional and unconditional
-        fields are two separate passes. Arguments and result as :meth:`sample`.
-        """
-        b = self._check_context(context)
-        if self.readout is not None:
-            return self._film_readout(context.lst, context.readout)
+    def _sample_naive(self, context: ImagineContext, x0: Tensor, j_steps: int, w: float) -> Tensor:
         assert self.dit is not None
         dit = self.dit
-        j_steps, w = self._sampling_args(steps, cfg_weight)
-        x0 = self._start_noise(b, context.lst, generator, noise)
+        b = x0.shape[0]
 
         def field(x: Tensor, _j: int, u: float) -> Tensor:
             us = torch.full((b,), u, device=x.device, dtype=x.dtype)
