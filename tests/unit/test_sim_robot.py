@@ -315,3 +315,48 @@ def test_script_assembler_splits_programs_anywhere():
             out += a.feed(stream[i : i + chunk])
         assert out == [prog, "movej([0,0,0,0,0,0])\n", prog]
         assert not a.partial
+
+
+def test_cli_options_map_to_the_config():
+    import argparse
+
+    from lifd.cli import sim_robot_cmd
+
+    parser = argparse.ArgumentParser()
+    sim_robot_cmd.add_arguments(parser)
+    args = parser.parse_args(
+        [
+            "--frequency",
+            "125",
+            "--servoj",
+            "dynamic",
+            "--version",
+            "3.14",
+            "--not-found",
+            "actual_q,timestamp",
+            "--in-use",
+            "input_int_register_24",
+            "--text-at",
+            "V,S",
+            "--reject-v2",
+            "--skip-every",
+            "3",
+            "--silence-after",
+            "1.5",
+            "--free-ports",
+        ]
+    )
+    cfg = sim_robot_cmd.config_from_args(args)
+    assert cfg.controller.series is CB3
+    assert cfg.controller.physics == "dynamic"
+    assert cfg.controller.controller_version == (3, 14, 0, 0)
+    assert cfg.faults.not_found == {"actual_q", "timestamp"}
+    assert cfg.faults.in_use == {"input_int_register_24"}
+    assert cfg.faults.text_at == {"V", "S"}
+    assert cfg.faults.reject_v2
+    assert cfg.faults.output_skip_every == 3
+    assert cfg.faults.silence_after == 1.5
+    assert cfg.rtde_port == 0
+    assert cfg.script_ports == (0, 0, 0)
+    with pytest.raises(ValueError, match="handshake points"):
+        sim_robot_cmd.config_from_args(parser.parse_args(["--text-at", "X"]))

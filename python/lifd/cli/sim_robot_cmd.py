@@ -61,6 +61,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     sim.add_argument("--version", help="URControl version the 'v' request answers, e.g. 5.9.0.0")
     sim.add_argument("--boot-offset", type=float, default=100.0, help="controller clock start [s]")
+    sim.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run the tick thread SCHED_FIFO at priority N (needs CAP_SYS_NICE; default off)",
+    )
     flt = parser.add_argument_group("fault injection")
     flt.add_argument("--reject-v2", action="store_true", help="refuse RTDE protocol 2")
     flt.add_argument("--not-found", action="append", metavar="NAMES", help="answer NOT_FOUND")
@@ -132,6 +139,7 @@ def config_from_args(args: argparse.Namespace) -> Any:  # noqa: ANN401 - avoids 
         physics=args.servoj,
         boot_offset=args.boot_offset,
         version=version,
+        rt_priority=args.rt_priority,
     )
     cfg = ServerConfig(
         host=args.host,

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import queue
 import threading
 import time
@@ -375,6 +376,8 @@ class ControllerConfig:
         servo_accel: acceleration clamp of the servoj reference [rad/s²].
         version: override of the ``v`` reply (major, minor, bugfix, build); None: the series'.
         realtime: pace ticks on the wall clock; False runs only through `Controller.run_ticks`.
+        rt_priority: SCHED_FIFO priority (1-99) of the tick thread; 0 keeps the normal
+            scheduler. Needs CAP_SYS_NICE; without it a warning is logged and ticks run normally.
     """
 
     series: Series = E_SERIES
@@ -384,6 +387,7 @@ class ControllerConfig:
     servo_accel: float = DEFAULT_SERVO_ACCEL
     version: tuple[int, int, int, int] | None = None
     realtime: bool = True
+    rt_priority: int = 0
 
     @property
     def controller_version(self) -> tuple[int, int, int, int]:
@@ -492,6 +496,12 @@ class Controller:
         return self._timing.summary(self.tick_dt)
 
     def _run(self) -> None:
+        prio = self.config.rt_priority
+        if prio > 0:
+            try:  # pid 0: this thread only
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            except (OSError, AttributeError) as e:
+                log.warning("tick thread keeps the normal scheduler (SCHED_FIFO %d: %s)", prio, e)
         period = self.tick_dt
         deadline = time.perf_counter()
         while not self._stop.is_set():

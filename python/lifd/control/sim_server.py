@@ -8,6 +8,10 @@ picks a free one, see `SimServer.ports`). What it does, per SPEC §4 and §10:
   decimated from the controller tick, recipe id echoed), input recipes numbered 1..N per
   session in setup order (a field owned by another session -> IN_USE; ownership released on
   disconnect), start/pause, inputs applied at the next tick, EOF treated as pause + release.
+  Where real controllers are [unverified] (SPEC §13) the simulator is permissive: input
+  packages count before S, an O or I while started replaces the recipe, an output rate above
+  the controller's is served at the controller's, and a malformed or unknown-id input package
+  is answered with an error text message and ignored (the connection stays up).
 * Dashboard: the commands ur_rtde and operators use (`DASHBOARD_HELP`), plus ``sim ...``
   commands to drive the fault switches of a running simulator from another process.
 * Script ingest: a complete ``def ...: ... end`` block (or a bare one-line command) becomes a
@@ -516,7 +520,10 @@ def _dashboard_reply(server: SimServer, line: str) -> str | None:
     if low == "quit":
         return None
     if low == "polyscopeversion":
-        return ctl.series.polyscope
+        version = ctl.config.controller_version
+        if version == ctl.series.version:
+            return ctl.series.polyscope
+        return f"URSoftware {'.'.join(map(str, version))} (lifd-sim)"
     if low == "get serial number":
         return ctl.series.serial
     if low == "get robot model":
