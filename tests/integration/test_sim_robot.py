@@ -732,6 +732,10 @@ def test_ur_rtde_three_concurrent_sessions(ur_sim):
     goal = HOME + np.array([0.3, -0.2, 0.2, 0.1, -0.1, 0.4])
     with receive() as r1, control() as c, receive() as r2:
         assert len(ur_sim.sessions()) == 3
+        # a second control interface finds the command registers owned by the first
+        with pytest.raises(RuntimeError, match="already in use"):
+            rtde_control.RTDEControlInterface(HOST)
+        assert wait_for(lambda: len(ur_sim.sessions()) == 3)
         assert c.moveJ(goal.tolist(), 1.5, 2.0)
         assert wait_for(lambda: _near(r1.getActualQ(), goal))  # receivers lag a package or two
         assert wait_for(lambda: _near(r2.getActualQ(), goal))

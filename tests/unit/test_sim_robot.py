@@ -360,3 +360,14 @@ def test_cli_options_map_to_the_config():
     assert cfg.script_ports == (0, 0, 0)
     with pytest.raises(ValueError, match="handshake points"):
         sim_robot_cmd.config_from_args(parser.parse_args(["--text-at", "X"]))
+
+
+def test_script_assembler_flushes_an_unterminated_program():
+    a = ScriptAssembler()
+    assert a.feed("def p():\n  sync()\n") == []
+    assert a.partial
+    assert a.flush() == "def p():\n  sync()\n"
+    assert not a.partial
+    assert a.feed("textmsg(1)") == []
+    assert a.partial
+    assert a.flush() == "textmsg(1)\n"

@@ -640,6 +640,8 @@ def _sim_command(server: SimServer, cmd: str) -> str:
 
 # --- script ingest ----------------------------------------------------------------------------
 
+SCRIPT_IDLE_S = 1.0
+"""Idle time after which an unterminated program on a script port is taken as complete [s]."""
 _BLOCK_OPEN = re.compile(r"^\s*(def|sec|thread)\s+\w+\s*\(.*\)\s*:\s*$|^\s*(if|while|for)\b.*:\s*$")
 _BLOCK_END = re.compile(r"^\s*end\b")
 
@@ -672,8 +674,8 @@ class ScriptAssembler:
 
     @property
     def partial(self) -> bool:
-        """True while a block is open."""
-        return self._depth > 0
+        """True while a block is open or text is buffered."""
+        return self._depth > 0 or bool(self._buf.strip()) or bool(self._lines)
 
     def feed(self, text: str) -> list[str]:
         """Add text; return the programs it completed."""
@@ -988,18 +990,21 @@ class SimServer:
 
     def _script_loop(self, conn: socket.socket) -> None:
         assembler = ScriptAssembler()
-        conn.settimeout(0.3)
+        conn.settimeout(0.2)
+        last = time.monotonic()
         try:
             while not self._stop.is_set():
                 try:
                     data = conn.recv(65536)
                 except TimeoutError:
-                    if assembler.partial:  # a sender that never closes its last block
+                    # a sender that leaves its last block (or line) open for a second
+                    if assembler.partial and time.monotonic() - last > SCRIPT_IDLE_S:
                         text = assembler.flush()
                         if text:
                             log.warning("script port: unterminated program taken as complete")
                             self._run_script(text)
                     continue
+                last = time.monotonic()
                 if not data:
                     break
                 for text in assembler.feed(data.decode("utf-8", "replace")):
