@@ -12,15 +12,9 @@ pytest.importorskip("mujoco")
 from lifd.control import sim_programs as sp
 from lifd.control import sim_robot as sr
 from lifd.control.rtde_wire import OUTPUT_VARIABLES
-from lifd.control.sim_controller import (
-    CB3,
-    OUTPUT_GETTERS,
-    Controller,
-    ControllerConfig,
-    InputState,
-    RuntimeState,
-)
-from lifd.control.sim_server import ScriptAssembler
+from lifd.control.sim_controller import Controller, ControllerConfig
+from lifd.control.sim_programs import ScriptAssembler
+from lifd.control.sim_state import CB3, OUTPUT_GETTERS, InputState, RuntimeState
 from lifd.envs.ur5e import model as ur5e
 
 RNG = np.random.default_rng(20261214)

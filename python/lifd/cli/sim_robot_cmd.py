@@ -103,8 +103,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> Any:  # noqa: ANN401 - avoids a heavy import
     """The `ServerConfig` the options describe."""
-    from lifd.control.sim_controller import ControllerConfig, series_for_frequency
+    from lifd.control.sim_controller import ControllerConfig
     from lifd.control.sim_server import FaultConfig, ServerConfig
+    from lifd.control.sim_state import series_for_frequency
 
     version = None
     if args.version:

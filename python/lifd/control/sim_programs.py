@@ -312,6 +312,80 @@ class LifdServo:
             self.state = LIFD_ERR_MODE
 
 
+# --- script ingest ----------------------------------------------------------------------------
+
+SCRIPT_IDLE_S = 1.0
+"""Idle time after which an unterminated program on a script port is taken as complete [s]."""
+_BLOCK_OPEN = re.compile(r"^\s*(def|sec|thread)\s+\w+\s*\(.*\)\s*:\s*$|^\s*(if|while|for)\b.*:\s*$")
+_BLOCK_END = re.compile(r"^\s*end\b")
+
+
+def _strip_comment(line: str) -> str:
+    quote = ""
+    for i, ch in enumerate(line):
+        if quote:
+            if ch == quote:
+                quote = ""
+        elif ch in "\"'":
+            quote = ch
+        elif ch == "#":
+            return line[:i]
+    return line
+
+
+class ScriptAssembler:
+    """Cuts a script-port byte stream into programs.
+
+    A program is a top-level ``def``/``sec`` block through its matching ``end`` (nested
+    ``if``/``while``/``for``/``thread`` blocks counted), with any comment lines before it; a
+    top-level line outside any block is a one-line program of its own.
+    """
+
+    def __init__(self) -> None:
+        self._buf = ""
+        self._lines: list[str] = []
+        self._depth = 0
+
+    @property
+    def partial(self) -> bool:
+        """True while a block is open or text is buffered."""
+        return self._depth > 0 or bool(self._buf.strip()) or bool(self._lines)
+
+    def feed(self, text: str) -> list[str]:
+        """Add text; return the programs it completed."""
+        self._buf += text
+        out: list[str] = []
+        while "\n" in self._buf:
+            line, self._buf = self._buf.split("\n", 1)
+            code = _strip_comment(line).strip()
+            self._lines.append(line)
+            if not code:
+                continue
+            if _BLOCK_OPEN.match(code):
+                self._depth += 1
+            elif _BLOCK_END.match(code):
+                self._depth = max(self._depth - 1, 0)
+                if self._depth == 0:
+                    out.append(self._take())
+            elif self._depth == 0:
+                out.append(self._take())
+        return out
+
+    def flush(self) -> str | None:
+        """Whatever is buffered as a program (an unterminated block), or None."""
+        if self._buf:
+            self._lines.append(self._buf)
+            self._buf = ""
+        text = self._take()
+        self._depth = 0
+        return text if text.strip() else None
+
+    def _take(self) -> str:
+        text = "\n".join(self._lines) + "\n"
+        self._lines = []
+        return text
+
+
 # --- recognition ---------------------------------------------------------------------------------
 
 

@@ -1,0 +1,165 @@
+"""The simulated controller's dashboard server (port 29999): one text command per line.
+
+The commands ur_rtde and operators use (`DASHBOARD_HELP`), plus ``sim ...`` commands that
+drive the fault switches and read the statistics of a running simulator from another process.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import TYPE_CHECKING
+
+from lifd.control.sim_controller import Controller
+from lifd.control.sim_programs import OneTick
+from lifd.control.sim_state import RobotMode, RuntimeState, SafetyMode
+
+if TYPE_CHECKING:
+    from lifd.control.sim_server import SimServer
+
+
+# --- dashboard ----------------------------------------------------------------------------------
+
+DASHBOARD_WELCOME = "Connected: Universal Robots Dashboard Server"
+DASHBOARD_HELP = (
+    "PolyscopeVersion, get serial number, get robot model, is in remote control, robotmode, "
+    "safetymode, safetystatus, programState, running, get loaded program, load <program>, "
+    "play, pause, stop, power on, power off, brake release, unlock protective stop, "
+    "close safety popup, close popup, popup <text>, restart safety, addToLog <text>, "
+    "isProgramSaved, quit; sim protective_stop | estop | release_estop | runtime_state <n> | "
+    "silence <s> | reset | timing | sessions | messages"
+)
+
+
+class _IdleProgram(OneTick):
+    """What ``play`` runs for a program loaded by name: PLAYING until stopped, no motion."""
+
+    def tick(self, ctl: Controller) -> bool:
+        """Always alive."""
+        return True
+
+
+def dashboard_reply(server: SimServer, line: str) -> str | None:
+    """The dashboard's answer to one command line (None: close the connection)."""
+    cmd = line.strip()
+    low = cmd.lower()
+    ctl = server.controller
+    snap = ctl.latest
+    if low == "quit":
+        return None
+    if low == "polyscopeversion":
+        version = ctl.config.controller_version
+        if version == ctl.series.version:
+            return ctl.series.polyscope
+        return f"URSoftware {'.'.join(map(str, version))} (lifd-sim)"
+    if low == "get serial number":
+        return ctl.series.serial
+    if low == "get robot model":
+        return "UR5"
+    if low == "is in remote control":
+        return "true"
+    if low == "robotmode":
+        return f"Robotmode: {RobotMode(snap.robot_mode).name}"
+    if low == "safetymode":
+        return f"Safetymode: {SafetyMode(snap.safety_mode).name}"
+    if low == "safetystatus":
+        return f"Safetystatus: {SafetyMode(snap.safety_mode).name}"
+    if low == "programstate":
+        name = {RuntimeState.PLAYING: "PLAYING", RuntimeState.PAUSED: "PAUSED"}.get(
+            RuntimeState(snap.runtime_state), "STOPPED"
+        )
+        return f"{name} {snap.program or server.loaded_program or '<unnamed>'}"
+    if low == "running":
+        return (
+            f"Program running: {'true' if snap.runtime_state == RuntimeState.PLAYING else 'false'}"
+        )
+    if low == "get loaded program":
+        return (
+            f"Loaded program: {server.loaded_program}"
+            if server.loaded_program
+            else "No program loaded"
+        )
+    if low == "isprogramsaved":
+        return f"true {server.loaded_program or '<unnamed>'}"
+    if low.startswith("load "):
+        server.loaded_program = cmd[5:].strip()
+        return f"Loading program: {server.loaded_program}"
+    if low == "play":
+
+        def play(c: Controller) -> bool:
+            if c.play():
+                return True
+            if server.loaded_program and c.runtime_state == RuntimeState.STOPPED:
+                return c.load_program(_IdleProgram(), server.loaded_program)
+            return False
+
+        return "Starting program" if server.call(play) else "Failed to execute: play"
+    if low == "pause":
+        return (
+            "Pausing program"
+            if server.call(Controller.pause_program)
+            else "Failed to execute: pause"
+        )
+    if low == "stop":
+        return "Stopped" if server.call(Controller.stop_program) else "Failed to execute: stop"
+    if low == "power on":
+        server.call(Controller.power_on)
+        return "Powering on"
+    if low == "power off":
+        server.call(Controller.power_off)
+        return "Powering off"
+    if low == "brake release":
+        server.call(Controller.brake_release)
+        return "Brake releasing"
+    if low == "unlock protective stop":
+        if server.call(Controller.unlock_protective_stop):
+            return "Protective stop releasing"
+        return "Cannot unlock protective stop: the robot is not in a protective stop"
+    if low == "close safety popup":
+        return "closing safety popup"
+    if low == "close popup":
+        return "closing popup"
+    if low.startswith("popup "):
+        return "showing popup"
+    if low.startswith("addtolog "):
+        server.call(lambda c: c.message(cmd[9:]))
+        return "Added log message"
+    if low == "restart safety":
+        server.call(_restart_safety)
+        return "Restarting safety"
+    if low == "help":
+        return DASHBOARD_HELP
+    if low.startswith("sim "):
+        return _sim_command(server, cmd[4:].strip())
+    return f"could not understand: '{cmd}'"
+
+
+def _restart_safety(c: Controller) -> None:
+    c.release_emergency_stop()
+    c.unlock_protective_stop()
+    c.power_off()
+
+
+def _sim_command(server: SimServer, cmd: str) -> str:
+    """The ``sim ...`` extension: fault switches and statistics for tests and operators."""
+    word, _, arg = cmd.partition(" ")
+    if word == "protective_stop":
+        server.call(Controller.protective_stop)
+    elif word == "estop":
+        server.call(Controller.emergency_stop)
+    elif word == "release_estop":
+        server.call(Controller.release_emergency_stop)
+    elif word == "runtime_state":
+        server.call(lambda c: c.set_runtime_state(int(arg)))
+    elif word == "silence":
+        server.silence(float(arg))
+    elif word == "reset":
+        server.call(lambda c: c.reset_arm())
+    elif word == "timing":
+        return json.dumps(server.controller.timing())
+    elif word == "sessions":
+        return json.dumps(server.session_stats())
+    elif word == "messages":
+        return json.dumps(server.controller.messages[-20:])
+    else:
+        return f"could not understand: 'sim {cmd}'"
+    return "ok"
