@@ -7,7 +7,7 @@ import sys
 from collections.abc import Sequence
 
 from lifd import __version__
-from lifd.cli import config_cmd, demo, sci_cmd, train_cmd
+from lifd.cli import config_cmd, demo, sci_cmd, sim_robot_cmd, train_cmd
 from lifd.errors import LifdError
 
 
@@ -23,6 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
     config_cmd.register(sub)
     sci_cmd.register(sub)
     train_cmd.register(sub)
+    sim_robot_cmd.register(sub)
     return parser
 
 
