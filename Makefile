@@ -2,7 +2,7 @@
 VENV := .venv/bin
 .DEFAULT_GOAL := help
 
-.PHONY: help setup demo test test-rust test-python test-slow lint lint-rust lint-python typecheck bench fmt
+.PHONY: help setup demo test test-rust test-python test-slow test-robot lint lint-rust lint-python typecheck bench fmt
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -23,6 +23,9 @@ test-python:
 
 test-slow: setup ## the slow tier (wheel install into a fresh venv, large inputs)
 	$(VENV)/python -m pytest -m slow
+
+test-robot: setup ## the robot tier: ur_rtde and our clients against the simulated UR5e (fixed ports)
+	$(VENV)/python -m pytest -m robot
 
 lint: lint-rust lint-python typecheck ## formatting, clippy, ruff
 
