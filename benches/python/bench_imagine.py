@@ -8,7 +8,8 @@ fields in separate passes. Both run on the same weights, observation and start n
 interleaved; the outputs are compared. Rows with w = 0 (no guidance, as the ``no_cfg`` ablation)
 run no unconditional pass in either sampler, so they isolate the precomputation's share.
 
-Run: ``python benches/python/bench_imagine.py [--preset tiny] [--steps 50 35 20] [--repeat 15]``.
+Run: ``python benches/python/bench_imagine.py [--preset tiny] [--steps 50 35 20] [--repeat 15]
+[--threads 1]``.
 """
 
 from __future__ import annotations
@@ -59,7 +60,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, nargs="+", default=[50, 35, 20])
     parser.add_argument("--batch", type=int, default=1, help="observations per call (policy: 1)")
     parser.add_argument("--repeat", type=int, default=15, help="timed calls per sampler and row")
-    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: leave as is)")
+    # One intra-op thread by default: at these sizes extra threads only add synchronisation, and
+    # on a shared CPU they make the timings swing by orders of magnitude.
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (0: torch default)")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = parser.parse_args()
     if args.threads:
