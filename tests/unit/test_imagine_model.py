@@ -240,6 +240,7 @@ def test_bad_shapes_name_the_argument():
         model.sample(ctx, 0)
 
 
+@pytest.mark.slow
 def test_tiny_overfit_lowers_the_loss_and_samples_approach_the_targets():
     # Smaller than tiny (N = 16, d = 32, M = 8) so that a few hundred steps stay fast.
     cfg = apply_overrides(
