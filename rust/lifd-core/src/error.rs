@@ -61,6 +61,32 @@ pub enum Error {
     /// The cost matrix admits no assignment of finite total cost.
     #[error("cost matrix is infeasible: no assignment avoids the +inf entries")]
     Infeasible,
+    /// Bytes from an RTDE peer that break the wire protocol: a bad length field, an unknown
+    /// package type, a payload of the wrong size for its type or recipe, malformed text.
+    #[error("RTDE protocol violation: {0}")]
+    Protocol(String),
+    /// The controller answered `NOT_FOUND` for a variable of a recipe: the name is unknown, or
+    /// not available in this direction or on this controller version.
+    #[error(
+        "the controller does not know RTDE {direction} variable {field:?} (NOT_FOUND: unknown \
+         name, or not available as an {direction} on this controller version)"
+    )]
+    NotFound {
+        /// The variable name as sent.
+        field: String,
+        /// `"input"` or `"output"`.
+        direction: &'static str,
+    },
+    /// The controller answered `IN_USE` for an input variable: another RTDE session or a
+    /// fieldbus adapter (EtherNet/IP, PROFINET, MODBUS) owns it.
+    #[error(
+        "RTDE input variable {field:?} is in use (IN_USE: owned by another RTDE session or by \
+         a fieldbus adapter such as EtherNet/IP, PROFINET or MODBUS)"
+    )]
+    InUse {
+        /// The variable name as sent.
+        field: String,
+    },
 }
 
 /// Result alias used throughout the core.

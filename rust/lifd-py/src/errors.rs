@@ -34,7 +34,9 @@ impl From<PyLifdError> for PyErr {
             E::Shape(_) | E::Empty { .. } => ShapeError::new_err(msg),
             E::NonFinite { .. } => NonFiniteError::new_err(msg),
             E::ZeroNorm { .. } => ZeroNormError::new_err(msg),
-            E::InvalidArgument(_) => InvalidInputError::new_err(msg),
+            E::InvalidArgument(_) | E::Protocol(_) | E::NotFound { .. } | E::InUse { .. } => {
+                InvalidInputError::new_err(msg)
+            }
             E::Infeasible => InfeasibleAssignmentError::new_err(msg),
             E::Io { .. } => StoreIOError::new_err(msg),
             E::Corrupt { .. } => CorruptDataError::new_err(msg),
