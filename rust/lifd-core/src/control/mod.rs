@@ -1,5 +1,5 @@
-//! The real-time control path to a UR5e: the RTDE wire protocol and recipes, UR5e kinematics,
-//! and jerk-limited trajectory streaming (issue: the real-time control loop).
+//! The real-time control path to a `UR5e`: the RTDE wire protocol and recipes, `UR5e`
+//! kinematics, and jerk-limited trajectory streaming.
 
 pub mod kinematics;
 pub mod protocol;
