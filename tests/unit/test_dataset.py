@@ -31,8 +31,9 @@ FIELDS = (
 )
 NAMES = [f.name for f in FIELDS]
 LENGTHS = (5, 1, 9, 3, 12)
-# A DataLoader that waits longer than this for a batch fails the test instead of hanging.
-TIMEOUT = 30
+# A DataLoader that waits longer than this for a batch fails the test instead of hanging. Spawned
+# workers import torch before their first batch, which took over 30 s on a loaded 2-core machine.
+TIMEOUT = 180
 
 
 def make_steps(n: int, seed: int) -> dict[str, np.ndarray]:
