@@ -20,8 +20,8 @@ pytestmark = pytest.mark.slow
 def expert_success_table(seeds: int = 50) -> dict[str, ExpertStats]:
     """Expert success per family over seeds ``0 .. seeds-1`` (no rendering).
 
-    Takes about 15-30 min for 50 seeds on one loaded CPU core (SA, four pick-and-places, is
-    most of it). Print with::
+    Takes about 10 min for 50 seeds on one idle CPU core, 29 min on a shared, loaded one (SA,
+    four pick-and-places per episode, is two thirds of it). Print with::
 
         for fam, st in expert_success_table().items():
             print(fam, f"{st.rate:.2f}", f"{st.mean_steps:.0f} steps", st.seeds, st.successes)

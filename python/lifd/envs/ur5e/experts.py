@@ -19,6 +19,9 @@ variation's free spot; SA inserts the blocks into the container's two slots in t
 lifts the occluder by its sides, sets it on the variation's free spot, then picks up the target
 and holds it; LR carries the green block onto the red one, aligned with it.
 
+Measured with `evaluate_expert` over reset seeds 0-49 (default scene config, 10 Hz): OM 50/50
+(56 steps on average), SA 50/50 (293 steps), HTR 50/50 (106 steps), LR 50/50 (63 steps).
+
 Example::
 
     env = UR5eTabletopEnv("SA", EnvConfig(rgb=False))
