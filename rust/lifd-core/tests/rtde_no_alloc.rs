@@ -71,7 +71,8 @@ fn control_rtde_hot_path_does_not_allocate() {
         ("input_int_register_24".to_owned(), FieldType::Int32),
         ("input_int_register_25".to_owned(), FieldType::Int32),
     ];
-    input_fields.extend((24..=33).map(|n| (format!("input_double_register_{n}"), FieldType::Double)));
+    input_fields
+        .extend((24..=33).map(|n| (format!("input_double_register_{n}"), FieldType::Double)));
     let input = Recipe::new(Direction::Input, Some(1), input_fields).unwrap();
 
     // Setup (may allocate): a burst of three output packages, the reused buffers.
@@ -100,8 +101,11 @@ fn control_rtde_hot_path_does_not_allocate() {
             }
             let burst = decoder.drain_newest_data(|_| Ok(())).unwrap();
             assert_eq!(burst.skipped, 2);
-            let Some(frame) = burst.newest else { panic!("no data") };
-            let Ok(Reply::DataPackage { recipe_id, values }) = Reply::decode(frame, ProtocolVersion::V2)
+            let Some(frame) = burst.newest else {
+                panic!("no data")
+            };
+            let Ok(Reply::DataPackage { recipe_id, values }) =
+                Reply::decode(frame, ProtocolVersion::V2)
             else {
                 panic!("not a data package")
             };
