@@ -1,4 +1,5 @@
 # Hand-written stub of the native module (rust/lifd-py); CI checks it with mypy.stubtest.
+from collections.abc import Sequence
 from typing import final
 
 import numpy as np
@@ -12,6 +13,8 @@ __all__ = [
     "matched_cosine",
     "sci_from_cosine",
     "task_mean",
+    "ur5e_forward",
+    "ur5e_inverse_nearest",
 ]
 
 __version__: str
@@ -74,3 +77,6 @@ class EpisodeStore:
         out: NDArray[np.uint8],
         valid: NDArray[np.bool_],
     ) -> None: ...
+
+def ur5e_forward(q: Sequence[float]) -> list[float]: ...
+def ur5e_inverse_nearest(pose: Sequence[float], q_current: Sequence[float]) -> list[float]: ...

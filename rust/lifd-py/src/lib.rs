@@ -6,6 +6,7 @@
 #![allow(clippy::doc_markdown)]
 
 mod buffer;
+mod control;
 mod errors;
 mod sci;
 
@@ -17,5 +18,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     sci::register(m)?;
     buffer::register(m)?;
+    control::register(m)?;
     Ok(())
 }
