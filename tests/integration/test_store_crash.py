@@ -118,7 +118,10 @@ def test_sigkill_never_loses_or_tears_a_committed_episode(tmp_path: Path):
         checked = len(store)
         store.verify()  # every earlier episode still has its committed bytes
     assert reported >= 10, "the writer should have committed episodes between kills"
-    assert torn >= 10, f"only {torn} of 50 kills hit an unfinished episode"
-    assert torn_chunks >= 10, f"only {torn_chunks} of 50 kills left compressed chunks behind"
+    # How many kills land between a flush and its commit is a matter of timing: 9 to 36 of 50
+    # were seen (fewer on a quiet machine). A handful proves the torn paths ran; demanding ten
+    # failed about one run in six.
+    assert torn >= 3, f"only {torn} of 50 kills hit an unfinished episode"
+    assert torn_chunks >= 3, f"only {torn_chunks} of 50 kills left compressed chunks behind"
     # The compressed field was stored compressed (the check above would pass on raw bytes too).
     assert (path / "view.seg").stat().st_size < committed_bytes / 2
