@@ -54,6 +54,7 @@ __all__ = [
     "CameraSpec",
     "camera_from_world",
     "camera_id",
+    "check_resolution",
     "d435i_intrinsics",
     "data_extrinsics",
     "default_rig",
@@ -257,7 +258,8 @@ def look_at_quat(
 # --------------------------------------------------------------------------------------------
 
 
-def _resolution(width: int, height: int) -> tuple[int, int]:
+def check_resolution(width: int, height: int) -> tuple[int, int]:
+    """``(width, height)`` as ints; raises InvalidInputError unless both are positive integers."""
     if (
         isinstance(width, bool)
         or isinstance(height, bool)
@@ -287,7 +289,7 @@ def intrinsics_from_fovy(fovy_deg: float, width: int, height: int) -> FloatArray
     Raises:
         InvalidInputError: ``fovy`` outside (0, 180) or a non-positive resolution.
     """
-    w, h = _resolution(width, height)
+    w, h = check_resolution(width, height)
     if not 0.0 < fovy_deg < 180.0:
         raise InvalidInputError(f"fovy must be in (0, 180) degrees, got {fovy_deg!r}")
     f = 0.5 * h / math.tan(math.radians(fovy_deg) / 2)
@@ -333,7 +335,7 @@ def model_intrinsics(model: MjModel, cam_id: int, width: int, height: int) -> Fl
     Raises:
         InvalidInputError: Unknown camera index, orthographic camera or bad resolution.
     """
-    w, h = _resolution(width, height)
+    w, h = check_resolution(width, height)
     if not 0 <= cam_id < int(model.ncam):
         raise InvalidInputError(f"camera index {cam_id} out of range (model has {model.ncam})")
     if int(model.cam_projection[cam_id]) != 0:  # mjPROJ_PERSPECTIVE == 0
@@ -517,7 +519,7 @@ def pixel_grid(height: int, width: int) -> FloatArray:
     Returns:
         ``(H, W, 2)`` with ``[i, j] = (j, i)`` = ``(u, v)``.
     """
-    w, h = _resolution(width, height)
+    w, h = check_resolution(width, height)
     v, u = np.meshgrid(
         np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij"
     )
@@ -591,7 +593,7 @@ class CameraSpec:
         quat = _vec(f"{self.name}.quat", self.quat, 4)
         if np.linalg.norm(quat) < 1e-9:
             raise InvalidInputError(f"{self.name}.quat must have a non-zero norm")
-        _resolution(self.width, self.height)
+        check_resolution(self.width, self.height)
         if not 0.0 < self.fovy < 180.0:
             raise InvalidInputError(f"{self.name}.fovy must be in (0, 180), got {self.fovy!r}")
         object.__setattr__(self, "pos", tuple(float(v) for v in pos))
@@ -784,8 +786,8 @@ def default_rig(
         raise InvalidInputError(
             f"policy_camera must be 'generic' or 'd435i', got {policy_camera!r}"
         )
-    width, height = _resolution(*resolution)
-    pw, ph = _resolution(*(policy_resolution or resolution))
+    width, height = check_resolution(*resolution)
+    pw, ph = check_resolution(*(policy_resolution or resolution))
     front_fovy = D435I_COLOR_FOV_DEG[1] if policy_camera == "d435i" else fovy
 
     def side(name: str) -> CameraSpec:

@@ -41,6 +41,7 @@ from lifd.envs.cameras import (
     MjData,
     MjModel,
     camera_id,
+    check_resolution,
     data_extrinsics,
     model_intrinsics,
     project,
@@ -269,7 +270,7 @@ class RGBDRenderer:
         global _ATEXIT_REGISTERED
         self._ctx: _GLContext = None
         self._con: Any = None
-        w, h = _check_resolution(width, height)
+        w, h = check_resolution(width, height)
         self.model = model
         self.width, self.height = w, h
         model.vis.quality.offsamples = 0
@@ -344,7 +345,7 @@ class RGBDRenderer:
     # -- rendering ------------------------------------------------------------------------
 
     def _size(self, width: int | None, height: int | None) -> tuple[int, int]:
-        w, h = _check_resolution(width or self.width, height or self.height)
+        w, h = check_resolution(width or self.width, height or self.height)
         if w > self._buffer[0] or h > self._buffer[1]:
             raise InvalidInputError(
                 f"{w}x{h} exceeds the renderer's offscreen buffer {self._buffer[0]}x"
@@ -494,21 +495,6 @@ class RGBDRenderer:
         extrinsics = data_extrinsics(data, ids)
         labels = tuple(self.model.camera(cid).name or f"#{cid}" for cid in ids)
         return ViewFrames(labels, rgb, depth, valid, intrinsics, extrinsics, seg)
-
-
-def _check_resolution(width: int, height: int) -> tuple[int, int]:
-    if (
-        isinstance(width, bool)
-        or isinstance(height, bool)
-        or int(width) != width
-        or int(height) != height
-        or width <= 0
-        or height <= 0
-    ):
-        raise InvalidInputError(
-            f"resolution must be two positive integers, got {width!r}x{height!r}"
-        )
-    return int(width), int(height)
 
 
 # --------------------------------------------------------------------------------------------
