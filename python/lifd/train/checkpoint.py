@@ -28,8 +28,10 @@ __all__ = [
     "Checkpoint",
     "latest_checkpoint",
     "load_checkpoint",
+    "restore_training",
     "save_checkpoint",
     "save_tensors_atomic",
+    "save_training",
 ]
 
 _LATEST = "latest"
@@ -155,3 +157,55 @@ def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
     except (OSError, ValueError, RuntimeError, KeyError, SafetensorError) as exc:
         raise CheckpointError(f"cannot read checkpoint {str(path)!r}: {exc}") from exc
     return Checkpoint(path=path, step=int(state["step"]), model=model, optim=optim, state=state)
+
+
+def save_training(
+    run_dir: str | os.PathLike[str],
+    step: int,
+    module: torch.nn.Module,
+    optim: torch.optim.Optimizer,
+    sched: torch.optim.lr_scheduler.LRScheduler,
+    rng: Tensor,
+    state: dict[str, Any],
+) -> Path:
+    """Checkpoint a training loop: module weights, optimiser, scheduler and RNG state.
+
+    Args:
+        run_dir: the run folder.
+        step: optimiser steps taken.
+        module: the trained module (its whole state dict is stored).
+        optim: its optimiser.
+        sched: its learning-rate scheduler.
+        rng: the RNG state the loop draws from (``torch.get_rng_state()`` or a generator's).
+        state: JSON-serialisable progress.
+
+    Returns:
+        The checkpoint folder.
+    """
+    extra = {"optimizer": optim.state_dict(), "scheduler": sched.state_dict(), "rng": rng}
+    return save_checkpoint(run_dir, step, module.state_dict(), extra, state)
+
+
+def restore_training(
+    run_dir: str | os.PathLike[str],
+    module: torch.nn.Module,
+    optim: torch.optim.Optimizer,
+    sched: torch.optim.lr_scheduler.LRScheduler,
+) -> tuple[int, Tensor, dict[str, Any]] | None:
+    """Load the newest checkpoint of a run written by :func:`save_training`, if there is one.
+
+    Returns:
+        None without a checkpoint, else ``(step, rng state, progress record)``; the module,
+        optimiser and scheduler hold the checkpoint's state.
+
+    Raises:
+        CheckpointError: the checkpoint cannot be read.
+    """
+    path = latest_checkpoint(run_dir)
+    if path is None:
+        return None
+    ckpt = load_checkpoint(path)
+    module.load_state_dict(ckpt.model, strict=True)
+    optim.load_state_dict(ckpt.optim["optimizer"])
+    sched.load_state_dict(ckpt.optim["scheduler"])
+    return ckpt.step, ckpt.optim["rng"], ckpt.state

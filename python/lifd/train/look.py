@@ -30,12 +30,7 @@ from lifd.look.encoder import LookEncoder
 from lifd.look.geometry import pose_encoding_to_extrinsics_intrinsics, rotation_angle_deg
 from lifd.look.losses import encoder_loss
 from lifd.look.synthetic import GeometryBatch, synthetic_scenes
-from lifd.train.checkpoint import (
-    latest_checkpoint,
-    load_checkpoint,
-    save_checkpoint,
-    save_tensors_atomic,
-)
+from lifd.train.checkpoint import restore_training, save_tensors_atomic, save_training
 from lifd.train.schedule import warmup_cosine
 
 __all__ = ["LookRun", "evaluate_look", "synthetic_source", "train_look"]
@@ -181,15 +176,11 @@ def train_look(
     sched = torch.optim.lr_scheduler.LambdaLR(optim, warmup_cosine(config, steps))
 
     start, resumed_from, before = 0, None, None
-    ckpt_path = latest_checkpoint(out) if resume else None
-    if ckpt_path is not None:
-        ckpt = load_checkpoint(ckpt_path)
-        encoder.load_state_dict(ckpt.model, strict=True)
-        optim.load_state_dict(ckpt.optim["optimizer"])
-        sched.load_state_dict(ckpt.optim["scheduler"])
-        torch.set_rng_state(ckpt.optim["rng"])
-        start = resumed_from = ckpt.step
-        before = ckpt.state.get("before")
+    restored = restore_training(out, encoder, optim, sched) if resume else None
+    if restored is not None:
+        start, rng, progress_state = restored
+        torch.set_rng_state(rng)
+        resumed_from, before = start, progress_state.get("before")
     held = [_to(b, device) for b in held_out_data]
     if before is None:
         before = evaluate_look(encoder, held, config)
@@ -227,17 +218,8 @@ def train_look(
             if done % checkpoint_every == 0 or done == steps:
                 log.write(json.dumps(row) + "\n")
                 log.flush()
-                save_checkpoint(
-                    out,
-                    done,
-                    encoder.state_dict(),
-                    {
-                        "optimizer": optim.state_dict(),
-                        "scheduler": sched.state_dict(),
-                        "rng": torch.get_rng_state(),
-                    },
-                    {"before": before, "config": to_dict(config)},
-                )
+                state = {"before": before, "config": to_dict(config)}
+                save_training(out, done, encoder, optim, sched, torch.get_rng_state(), state)
 
     after = evaluate_look(encoder, held, config)
     save_tensors_atomic(encoder.state_dict(), out / "encoder.safetensors")

@@ -36,12 +36,7 @@ from lifd.look.teacher import (
     ema_beta,
     sample_subsets,
 )
-from lifd.train.checkpoint import (
-    latest_checkpoint,
-    load_checkpoint,
-    save_checkpoint,
-    save_tensors_atomic,
-)
+from lifd.train.checkpoint import restore_training, save_tensors_atomic, save_training
 from lifd.train.schedule import warmup_cosine
 
 __all__ = ["TeacherRun", "encode_views", "evaluate_teacher", "train_teacher"]
@@ -186,15 +181,11 @@ def train_teacher(
     sched = torch.optim.lr_scheduler.LambdaLR(optim, warmup_cosine(config, steps))
     gen = torch.Generator().manual_seed(seed)
     start, resumed_from, before = 0, None, None
-    ckpt_path = latest_checkpoint(out) if resume else None
-    if ckpt_path is not None:
-        ckpt = load_checkpoint(ckpt_path)
-        teacher.load_state_dict(ckpt.model, strict=True)
-        optim.load_state_dict(ckpt.optim["optimizer"])
-        sched.load_state_dict(ckpt.optim["scheduler"])
-        gen.set_state(ckpt.optim["generator"])
-        start = resumed_from = ckpt.step
-        before = ckpt.state.get("before")
+    restored = restore_training(out, teacher, optim, sched) if resume else None
+    if restored is not None:
+        start, rng, progress_state = restored
+        gen.set_state(rng)
+        resumed_from, before = start, progress_state.get("before")
     if before is None:
         before = evaluate_teacher(teacher, held)
 
@@ -222,17 +213,8 @@ def train_teacher(
             if done % checkpoint_every == 0 or done == steps:
                 log.write(json.dumps(row) + "\n")
                 log.flush()
-                save_checkpoint(
-                    out,
-                    done,
-                    teacher.state_dict(),
-                    {
-                        "optimizer": optim.state_dict(),
-                        "scheduler": sched.state_dict(),
-                        "generator": gen.get_state(),
-                    },
-                    {"before": before, "config": to_dict(config)},
-                )
+                state = {"before": before, "config": to_dict(config)}
+                save_training(out, done, teacher, optim, sched, gen.get_state(), state)
 
     after = evaluate_teacher(teacher, held)
     save_tensors_atomic(teacher.state_dict(), out / "teacher.safetensors")
