@@ -31,11 +31,13 @@ if [ ! -x .venv/bin/python ]; then
   say "creating .venv with $("$python" --version)"
   "$python" -m venv .venv
 fi
-stamp=".venv/.requirements-$(sha256sum requirements.txt | cut -c1-16)"
+stamp=".venv/.requirements-$(cat requirements.txt requirements-nodeps.txt | sha256sum | cut -c1-16)"
 if [ ! -f "$stamp" ]; then
   say "installing pinned dependencies (requirements.txt; the first run downloads torch)"
   .venv/bin/python -m pip install -q --upgrade pip
   .venv/bin/python -m pip install -q -r requirements.txt
+  # Packages whose own pins conflict with ours (metaworld pins an old mujoco): no resolution.
+  .venv/bin/python -m pip install -q --no-deps -r requirements-nodeps.txt
   rm -f .venv/.requirements-*
   touch "$stamp"
 fi
