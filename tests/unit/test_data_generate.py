@@ -1,0 +1,298 @@
+"""Demo generation on a tiny numpy suite (fast), plus one real UR5e demo (slow: 48 px, 2 views)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lifd.cli.main import main
+from lifd.data import store as store_module
+from lifd.data.generate import GenerateConfig, GenerationError, demo_seed, generate
+from lifd.data.schema import DemoReader
+from lifd.envs.cameras import camera_from_world
+from lifd.envs.render import ViewFrames
+from lifd.envs.suite import get_suite, register_suite, suite_names
+from lifd.errors import ConfigError, StoreIOError
+
+
+class FakeEnv:
+    """Episodes of ``4 + seed % 5`` steps whose every number derives from (seed, t)."""
+
+    def __init__(self, task, resolution, views):
+        self.task = task
+        self.w, self.h = resolution
+        self.views = views
+        self.seed = 0
+        self.t = 0
+
+    def reset(self, seed):
+        self.seed, self.t = seed, 0
+        return self._obs(), {"instruction": f"do {self.task} number {seed % 100}"}
+
+    def _obs(self):
+        base = (self.seed * 7 + self.t * 3) % 251
+        rgb = ((np.arange(self.h * self.w * 3) + base) % 256).astype(np.uint8)
+        return {"rgb": rgb.reshape(self.h, self.w, 3), "t": self.t, "seed": self.seed}
+
+    def step(self, action):
+        self.t += 1
+        done = self.t >= 4 + self.seed % 5
+        info = {"success": done and self.seed % 3 != 0}  # every third seed fails
+        return self._obs(), 0.0, done, False, info
+
+    def render_views(self, cameras=None, *, segmentation=False, width=None, height=None):
+        names = tuple(cameras)
+        v = len(names)
+        rgb = np.full((v, height, width, 3), (self.seed + self.t) % 200 + 1, np.uint8)
+        depth = np.full((v, height, width), 1.0 + 0.125 * self.t, np.float32)
+        k = np.tile(np.eye(3), (v, 1, 1)) * 10.0
+        ext = np.zeros((v, 3, 4))
+        ext[:, :, :3] = np.eye(3)
+        ext[:, :, 3] = [[self.t, i, 1.0] for i in range(v)]  # camera-from-world translation
+        return ViewFrames(names, rgb, depth, depth > 0, k, ext)
+
+    def close(self):
+        pass
+
+
+class FakeExpert:
+    def __init__(self, env):
+        self.env = env
+
+    def reset(self):
+        pass
+
+    def act(self, obs):
+        return np.array([obs["t"], obs["seed"] % 1000], np.float32)
+
+
+class FakeSuite:
+    name = "fake"
+    proprio_dim = 3
+    action_dim = 2
+    cameras = ("front", "top", "side")
+
+    def tasks(self):
+        return ("A", "B")
+
+    def resolve_task(self, task):
+        if task.upper() not in self.tasks():
+            raise ConfigError(f"unknown fake task {task!r}; tasks: {list(self.tasks())}")
+        return task.upper()
+
+    def instruction(self, task, info=None):
+        return info["instruction"] if info else f"do {task}"
+
+    def make_env(self, task, resolution, views, view_resolution):
+        return FakeEnv(task, resolution, views)
+
+    def reset(self, env, seed):
+        return env.reset(seed)
+
+    def make_expert(self, env):
+        return FakeExpert(env)
+
+    def observe(self, env, obs):
+        return obs["rgb"], np.array([obs["t"], obs["seed"] % 97, 0.5], np.float32)
+
+    def success(self, info):
+        return bool(info["success"])
+
+    def episode_extras(self, env):
+        return {"fake_seed": env.seed}
+
+
+class NeverSucceeds(FakeSuite):
+    name = "never"
+
+    def success(self, info):
+        return False
+
+
+register_suite("fake", FakeSuite)
+register_suite("never", NeverSucceeds)
+
+
+def _cfg(**kw):
+    base = {
+        "suite": "fake",
+        "tasks": ("A", "B"),
+        "demos": 3,
+        "resolution": (20, 16),
+        "views": ("front", "top"),
+        "view_resolution": (18, 18),
+        "view_every": 2,
+    }
+    base.update(kw)
+    return GenerateConfig(**base)
+
+
+def _contents(path):
+    reader = DemoReader(path)
+    out = {}
+    for i in range(len(reader)):
+        m = reader.meta(i)
+        ep = reader.store.episode(i)
+        out[(m.task, m.index)] = (m.seed, m.attempts, {k: np.array(ep[k]) for k in ep})
+    return out
+
+
+def test_generates_every_demo_with_views_on_every_kth_step(tmp_path):
+    summary = generate(_cfg(), tmp_path / "d", progress=False)
+    assert (summary.written, summary.skipped, summary.failed) == (6, 0, [])
+    reader = DemoReader(tmp_path / "d")
+    assert len(reader) == 6
+    # Interleaved order: A0, B0, A1, B1, ...
+    assert [(reader.meta(i).task, reader.meta(i).index) for i in range(6)] == [
+        (t, i) for i in range(3) for t in ("A", "B")
+    ]
+    for i in range(6):
+        m = reader.meta(i)
+        first = demo_seed(0, m.task, m.index)
+        assert m.seed == (first + m.attempts - 1) % 2**31  # retried with the next seeds
+        assert m.seed % 3 != 0  # the failing seeds were not stored
+        assert m.attempts == 1 + sum(1 for s in range(first, m.seed) if s % 3 == 0)
+        assert m.instruction == f"do {m.task} number {m.seed % 100}"
+        assert m.extra["fake_seed"] == m.seed
+        assert (m.cameras, m.resolution, m.view_resolution) == (
+            ("front", "top"),
+            (20, 16),
+            (18, 18),
+        )
+        ep = reader.store.episode(i)
+        steps = 4 + m.seed % 5
+        assert m.steps == steps == len(ep["rgb"])
+        np.testing.assert_array_equal(ep["action"][:, 0], np.arange(steps))  # action at t
+        np.testing.assert_array_equal(reader.view_steps(i), np.arange(0, steps, 2))
+        views = reader.views(i)
+        assert views["views_rgb"].shape == (len(views["step"]), 2, 18, 18, 3)
+        np.testing.assert_allclose(views["views_depth"][:, 0, 0, 0], 1.0 + 0.125 * views["step"])
+        # Stored extrinsics are world-from-camera: inverting them gives the env's camera-from-world.
+        back = camera_from_world(views["extrinsics"][-1])
+        np.testing.assert_allclose(back[:, :, 3], [[views["step"][-1], v, 1.0] for v in (0, 1)])
+    assert summary.attempts == sum(reader.meta(i).attempts for i in range(6))
+
+
+def test_resume_skips_finished_demos_and_refuses_other_settings(tmp_path):
+    out = tmp_path / "d"
+    generate(_cfg(demos=2), out, progress=False)
+    before = _contents(out)
+    summary = generate(_cfg(demos=3), out, progress=False)
+    assert (summary.written, summary.skipped) == (2, 4)
+    after = _contents(out)
+    assert sorted(after) == [(t, i) for t in ("A", "B") for i in range(3)]
+    for key, (seed, attempts, arrays) in before.items():
+        assert after[key][:2] == (seed, attempts)
+        for name, a in arrays.items():
+            np.testing.assert_array_equal(after[key][2][name], a)
+    assert generate(_cfg(demos=3), out, progress=False).written == 0  # nothing left to do
+    with pytest.raises(ConfigError, match="--seed 0"):
+        generate(_cfg(seed=5), out, progress=False)
+    with pytest.raises(ConfigError, match="other fields"):
+        generate(_cfg(resolution=(24, 24)), out, progress=False)
+
+
+def test_an_expert_that_always_fails_is_reported_not_stored(tmp_path, capsys):
+    summary = generate(
+        _cfg(suite="never", tasks=("A",), demos=2, max_attempts=3), tmp_path / "d", progress=False
+    )
+    assert summary.failed == [("A", 0), ("A", 1)]
+    assert (summary.written, summary.attempts) == (0, 6)
+    assert len(DemoReader(tmp_path / "d")) == 0
+    args = ["data", "generate", "--suite", "never", "--tasks", "A", "--demos", "1", "--quiet"]
+    args += ["--max-attempts", "2", "--resolution", "16", "--out", str(tmp_path / "e")]
+    code = main(args)
+    assert code == 1
+    assert "failed every attempt on A #0" in capsys.readouterr().err
+
+
+def test_a_full_disk_stops_cleanly_and_keeps_finished_episodes(tmp_path, monkeypatch):
+    out = tmp_path / "d"
+    real = store_module.EpisodeStore.extend
+    calls = {"n": 0}
+
+    def extend(self, steps):
+        calls["n"] += 1
+        if calls["n"] == 3:  # the third episode (one chunk per episode here)
+            raise StoreIOError("write failed: No space left on device (os error 28)")
+        return real(self, steps)
+
+    monkeypatch.setattr(store_module.EpisodeStore, "extend", extend)
+    with pytest.raises(
+        GenerationError, match=r"disk full.*the 2 episodes committed before are intact"
+    ):
+        generate(_cfg(), out, progress=False)
+    reader = DemoReader(out)
+    assert len(reader) == 2  # two episodes made it before the failing write
+    reader.store.verify()
+    monkeypatch.setattr(store_module.EpisodeStore, "extend", real)
+    summary = generate(_cfg(), out, progress=False)
+    assert (summary.written, summary.skipped) == (4, 2)
+
+
+def test_bad_input_gives_clear_errors(tmp_path, capsys):
+    with pytest.raises(ConfigError, match="unknown fake task 'Z'"):
+        generate(_cfg(tasks=("A", "Z")), tmp_path / "a", progress=False)
+    with pytest.raises(ConfigError, match="tasks repeat"):
+        generate(_cfg(tasks=("A", "a")), tmp_path / "a", progress=False)
+    with pytest.raises(ConfigError, match=r"unknown views \['back'\]"):
+        generate(_cfg(views=("front", "back")), tmp_path / "a", progress=False)
+    with pytest.raises(ConfigError, match="unknown suite 'nope'"):
+        generate(_cfg(suite="nope"), tmp_path / "a", progress=False)
+    with pytest.raises(ConfigError, match="impossible resolution"):
+        _cfg(resolution=(4, 4))
+    with pytest.raises(ConfigError, match="view_every"):
+        _cfg(view_every=0)
+    assert not (tmp_path / "a").exists() or not any((tmp_path / "a").iterdir())
+    code = main(["data", "generate", "--suite", "fake", "--resolution", "9000", "--out", "x"])
+    assert code == 2
+    assert "impossible resolution '9000'" in capsys.readouterr().err
+    assert {"fake", "ur5e"} <= set(suite_names())
+
+
+def test_cli_generates_and_resumes(tmp_path, capsys):
+    args = ["data", "generate", "--suite", "fake", "--tasks", "b", "--demos", "2", "--quiet"]
+    args += ["--resolution", "20x16", "--views", "top", "--view-every", "3"]
+    args += ["--out", str(tmp_path / "d")]
+    assert main(args) == 0
+    assert "wrote 2 demos" in capsys.readouterr().out
+    assert main(args) == 0
+    assert "wrote 0 demos" in capsys.readouterr().out
+    reader = DemoReader(tmp_path / "d")
+    assert reader.store.episode(0)["rgb"].shape[1:] == (16, 20, 3)
+    assert reader.meta(0).cameras == ("top",)
+
+
+@pytest.mark.slow  # the UR5e physics alone takes seconds per episode
+def test_a_real_ur5e_demo(tmp_path):
+    pytest.importorskip("mujoco")
+    from lifd.envs.render import GLUnavailableError
+
+    cfg = GenerateConfig(
+        tasks=("LR",), demos=1, resolution=(48, 48), views=("front", "top"), view_every=10
+    )
+    try:
+        summary = generate(cfg, tmp_path / "d", progress=False)
+    except GLUnavailableError as exc:  # pragma: no cover (machines without EGL/OSMesa)
+        pytest.skip(str(exc))
+    assert summary.written == 1
+    reader = DemoReader(tmp_path / "d")
+    m = reader.meta(0)
+    ep = reader.store.episode(0)
+    assert m.success
+    assert ep["proprio"].shape == (m.steps, 13)
+    # The gripper opening is normalised to [0, 1] in proprio and action (DESIGN.md section 8).
+    for g in (ep["proprio"][:, 12], ep["action"][:, 6]):
+        assert g.min() >= 0.0
+        assert g.max() <= 1.0
+    assert ep["proprio"][0, 12] > 0.95  # starts open
+    assert ep["action"][:, 6].min() < 0.05  # closes on the block
+    views = reader.views(0)
+    assert views["views_rgb"].shape[1:] == (2, 48, 48, 3)
+    assert views["views_rgb"].std() > 5  # a scene, not a blank
+    # The stored front-camera pose is the episode's policy camera (world-from-camera, 4x4).
+    np.testing.assert_allclose(
+        views["extrinsics"][0, 0], np.array(m.extra["policy_extrinsics"]), atol=1e-5
+    )
+    assert np.allclose(views["extrinsics"][0, :, 3], [0, 0, 0, 1])
+    assert get_suite("ur5e").proprio_dim == 13
