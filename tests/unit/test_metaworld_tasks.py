@@ -150,3 +150,24 @@ def test_suite_registers_by_name():
     register()
     assert "metaworld" in suite_mod.suite_names()
     assert isinstance(suite_mod.get_suite("metaworld"), MetaWorldSuite)
+
+
+@needs_metaworld
+def test_gymnasium_ids_make_the_env():
+    import gymnasium as gym
+
+    from lifd.envs.metaworld import MetaWorldConfig, MetaWorldEnv, env_id, register_envs
+
+    ids = register_envs()
+    assert len(ids) == 50
+    assert register_envs() == ids
+    assert env_id("door open") == "lifd/MetaWorld-door-open-v3"
+    env = gym.make(env_id("door-open"), config=MetaWorldConfig(rgb=False), max_episode_steps=10)
+    try:
+        inner = env.unwrapped
+        assert isinstance(inner, MetaWorldEnv)
+        assert inner.task == "door-open-v3"
+        _, info = env.reset(seed=2)
+        assert info["layout_seed"] == 2
+    finally:
+        env.close()

@@ -25,7 +25,13 @@ Example::
     views = env.render_views()  # 7 x (224, 224) RGB-D with intrinsics/extrinsics
 """
 
-from lifd.envs.metaworld.env import MAX_STEPS, MetaWorldConfig, MetaWorldEnv
+from lifd.envs.metaworld.env import (
+    MAX_STEPS,
+    MetaWorldConfig,
+    MetaWorldEnv,
+    env_id,
+    register_envs,
+)
 from lifd.envs.metaworld.experts import MetaWorldExpert
 from lifd.envs.metaworld.rig import TABLE_CENTER, metaworld_rig
 from lifd.envs.metaworld.sim import MetaWorldUnavailableError, available, unavailable_reason
@@ -55,8 +61,10 @@ __all__ = [
     "MetaWorldUnavailableError",
     "available",
     "benchmark_tasks",
+    "env_id",
     "instruction",
     "metaworld_rig",
+    "register_envs",
     "reliable_tasks",
     "resolve_task",
     "unavailable_reason",

@@ -47,7 +47,7 @@ from gymnasium.error import ResetNeeded
 from lifd.envs.cameras import ANCHOR_VIEW, CameraRig, check_resolution
 from lifd.envs.metaworld.rig import metaworld_rig
 from lifd.envs.metaworld.sim import new_sim, reset_layout
-from lifd.envs.metaworld.tasks import instruction, resolve_task
+from lifd.envs.metaworld.tasks import TASKS, instruction, resolve_task
 from lifd.envs.render import RGBDRenderer, ViewFrames
 from lifd.errors import (
     ConfigError,
@@ -57,7 +57,7 @@ from lifd.errors import (
     ShapeError,
 )
 
-__all__ = ["MAX_STEPS", "MetaWorldConfig", "MetaWorldEnv"]
+__all__ = ["MAX_STEPS", "MetaWorldConfig", "MetaWorldEnv", "env_id", "register_envs"]
 
 MAX_STEPS = 500
 """The benchmark's episode length (``SawyerXYZEnv.max_path_length``)."""
@@ -337,6 +337,26 @@ class MetaWorldEnv(gym.Env[Obs, npt.NDArray[np.float32]]):
         obs["state"] = self._state.copy()
         obs["instruction"] = self._instruction
         return obs
+
+
+def env_id(task: str) -> str:
+    """Gymnasium id of a task's environment, e.g. ``"lifd/MetaWorld-pick-place-v3"``."""
+    return f"lifd/MetaWorld-{resolve_task(task)}"
+
+
+def register_envs() -> tuple[str, ...]:
+    """Register the 50 tasks with Gymnasium (idempotent).
+
+    Returns:
+        The ids, e.g. ``gymnasium.make("lifd/MetaWorld-push-v3", config=MetaWorldConfig())``.
+    """
+    ids = []
+    for task in TASKS:
+        name = env_id(task)
+        if name not in gym.registry:
+            gym.register(name, entry_point=f"{__name__}:MetaWorldEnv", kwargs={"task": task})
+        ids.append(name)
+    return tuple(ids)
 
 
 def _is_int(value: object) -> bool:
