@@ -7,7 +7,15 @@ import sys
 from collections.abc import Sequence
 
 from lifd import __version__
-from lifd.cli import config_cmd, data_cmd, demo, sci_cmd, sim_robot_cmd, train_cmd
+from lifd.cli import (
+    config_cmd,
+    demo,
+    diagnose_cmd,
+    eval_cmd,
+    sci_cmd,
+    sim_robot_cmd,
+    train_cmd,
+)
 from lifd.errors import LifdError
 
 
@@ -24,7 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     sci_cmd.register(sub)
     train_cmd.register(sub)
     sim_robot_cmd.register(sub)
-    data_cmd.register(sub)
+    eval_cmd.register(sub)
+    diagnose_cmd.register(sub)
     return parser
 
 

@@ -22,7 +22,7 @@ from typing import Any
 
 from lifd.errors import ConfigError
 from lifd.eval.plots import bar_plot, curve_plot
-from lifd.eval.policies import PolicyFactory
+from lifd.eval.policies import PolicyFactory, may_have
 from lifd.eval.report import markdown_table, summarize
 from lifd.eval.rollout import Perturbation, RolloutResult, TeacherFn
 from lifd.eval.runner import EnvFactory, RecordOptions, evaluate
@@ -284,6 +284,9 @@ def memory_zeroing(
     steps: Sequence[int] = ZEROING_STEPS,
 ) -> Diagnostic:
     """Success with the memory zeroed at each step, against the unzeroed control (same seeds)."""
+    lacking = [m for m, f in methods.items() if not may_have(f, "zero_memory")]
+    if lacking:
+        raise ConfigError(f"memory zeroing needs policies with zero_memory(); {lacking} have none")
     control = Perturbation()
     perts = [control, *[Perturbation(zero_memory_at=(int(s),)) for s in steps]]
     results = settings.run(methods, perts)

@@ -38,6 +38,7 @@ __all__ = [
     "PolicyFactory",
     "PolicySpec",
     "RandomPolicy",
+    "may_have",
     "scene_tokens",
 ]
 
@@ -225,3 +226,18 @@ class PolicySpec:
         from lifd.eval.checkpoint import load_policy
 
         return load_policy(self.name, steps=self.steps, device=self.device)
+
+
+def may_have(factory: PolicyFactory, attribute: str) -> bool:
+    """Whether the policies a factory builds can have ``attribute`` (checked before any run).
+
+    False only when it is known not to: a policy class without it, or a baseline
+    :class:`PolicySpec` whose class lacks it. Checkpoints and other factories give True.
+    """
+    if isinstance(factory, PolicySpec):
+        if factory.is_checkpoint:
+            return True
+        factory = BASELINES[factory.name]
+    if isinstance(factory, type):
+        return hasattr(factory, attribute)
+    return True

@@ -13,10 +13,11 @@ the worker that ran the episode.
 
 from __future__ import annotations
 
+import atexit
 import concurrent.futures as cf
 import multiprocessing
 import os
-from collections.abc import Callable, Hashable, Mapping, Sequence
+from collections.abc import Hashable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -90,25 +91,53 @@ class Job:
     warmup: int = sci.DEFAULT_WARMUP
 
 
-_ENVS: dict[Hashable, EvalEnv] = {}
-_POLICIES: dict[Hashable, Policy] = {}
+class _Cache:
+    """Environments per (factory, task) and policies per (env, policy factory, task)."""
+
+    def __init__(self) -> None:
+        self.envs: dict[Hashable, EvalEnv] = {}
+        self.policies: dict[Hashable, Policy] = {}
+
+    @staticmethod
+    def _key(*parts: object) -> tuple[object, ...]:
+        try:
+            hash(parts)
+        except TypeError:
+            raise ConfigError(
+                "environment and policy factories must be hashable (a class, a function or a "
+                f"frozen dataclass) so that workers can reuse them; got {parts[:-1]!r}"
+            ) from None
+        return parts
+
+    def get(self, job: Job) -> tuple[EvalEnv, Policy]:
+        task = job.key.task
+        ekey = self._key(job.env, task)
+        if ekey not in self.envs:
+            self.envs[ekey] = job.env.make(task)
+        env = self.envs[ekey]
+        pkey = self._key(job.env, job.policy, task)
+        if pkey not in self.policies:
+            self.policies[pkey] = job.policy(env)
+        return env, self.policies[pkey]
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+        self.envs.clear()
+        self.policies.clear()
 
 
-def _cached(cache: dict[Hashable, Any], key: tuple[Any, ...], build: Callable[[], Any]) -> Any:  # noqa: ANN401
-    try:
-        hash(key)
-    except TypeError:
-        return build()
-    if key not in cache:
-        cache[key] = build()
-    return cache[key]
+_WORKER_CACHE = _Cache()
 
 
-def run_job(job: Job) -> RolloutResult:
-    """Run one job in this process (environments and policies are cached per process)."""
-    task = job.key.task
-    env: EvalEnv = _cached(_ENVS, (job.env, task), lambda: job.env.make(task))
-    policy: Policy = _cached(_POLICIES, (job.env, job.policy, task), lambda: job.policy(env))
+def run_job(job: Job, cache: _Cache | None = None) -> RolloutResult:
+    """Run one job in this process.
+
+    Args:
+        job: the rollout.
+        cache: environments and policies to reuse (default: this worker process's own).
+    """
+    env, policy = (cache or _WORKER_CACHE).get(job)
     result = run_rollout(
         env,
         policy,
@@ -128,6 +157,7 @@ def run_job(job: Job) -> RolloutResult:
 
 
 def _init_worker(threads: int) -> None:
+    atexit.register(_WORKER_CACHE.close)  # free renderers before interpreter teardown
     os.environ.setdefault("MUJOCO_GL", "egl")
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(threads)
@@ -279,10 +309,11 @@ def evaluate(
     writer = _StoreWriter(rec.store, rec.suite) if rec.store is not None else None
     results: list[RolloutResult | None] = [None] * len(jobs)
     bar = tqdm(total=len(jobs), desc="rollouts", unit="ep", disable=not progress)
+    local = _Cache()
     try:
         if workers == 1:
             for i, job in enumerate(jobs):
-                results[i] = _finish(run_job(job), writer, bar)
+                results[i] = _finish(run_job(job, local), writer, bar)
         else:
             threads = max(1, (os.cpu_count() or 1) // workers)
             ctx = multiprocessing.get_context("spawn")
@@ -298,6 +329,7 @@ def evaluate(
                         fut.cancel()
                     raise
     finally:
+        local.close()
         bar.close()
         if writer is not None:
             writer.close()

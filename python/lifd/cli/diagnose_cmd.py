@@ -1,0 +1,101 @@
+"""``lifd diagnose KIND``: the paper's diagnostics, each a PNG plot plus a Markdown/JSON table.
+
+Kinds: ``sci`` (rollout SCI against the frozen teacher), ``occlusion`` (success and SCI against
+0-60 % random occluders), ``memory`` (memory zeroed at steps 10/20/40 on LR against the
+unzeroed control), ``roi`` (gray ROI at steps 12-24: stepwise SCI, ΔSCI_mask, T_rec),
+``ablation`` and ``staged-vs-joint`` (variants against a control, same episodes), ``latency``
+(policy update time at J = 50/35/20, device named). Files go to ``<out>/<kind>.{png,md,json}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from lifd.cli.eval_cmd import add_run_arguments, parse_methods, run_settings
+from lifd.errors import ConfigError
+
+KINDS = ("sci", "occlusion", "memory", "roi", "ablation", "staged-vs-joint", "latency")
+
+
+def _ints(text: str, what: str) -> list[int]:
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ConfigError(f"{what} must be comma-separated integers, got {text!r}") from None
+
+
+def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action is private
+    """Registers ``lifd diagnose``."""
+    parser = sub.add_parser(
+        "diagnose", help="SCI, occlusion, memory, ROI, ablation, latency", description=__doc__
+    )
+    parser.add_argument("kind", choices=KINDS, help="which diagnostic")
+    add_run_arguments(parser, default_policy="expert")
+    parser.set_defaults(out="runs/diagnose", baselines="none")
+    parser.add_argument("--levels", default="0,10,20,30,40,50,60", help="occlusion levels in %%")
+    parser.add_argument("--zero-steps", default="10,20,40", help="memory: steps to zero at")
+    parser.add_argument("--control", default=None, help="ablation: the control's label (first)")
+    parser.add_argument("--j", default="50,35,20", help="latency: RF steps J")
+    parser.add_argument("--repeats", type=int, default=20, help="latency: timed calls per J")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Executes ``lifd diagnose``."""
+    from lifd.eval import diagnostics as dg
+    from lifd.eval.latency import latency_sweep
+    from lifd.eval.roi import roi_mask_diagnostic
+
+    methods = parse_methods(args)
+    kind = args.kind
+    if kind == "latency":
+        settings = run_settings(args, methods, kind=kind)
+        label, factory = next(iter(methods.items()))
+        diag = latency_sweep(
+            factory,
+            settings.env,
+            settings.tasks[0],
+            args.out,
+            steps=_ints(args.j, "--j"),
+            repeats=args.repeats,
+            device=args.device,
+            context={**settings.context, "policy": label},
+        )
+    elif kind == "sci":
+        diag = dg.sci_diagnostic(
+            methods, run_settings(args, methods, need_teacher=True, kind=kind), args.out
+        )
+    elif kind == "occlusion":
+        levels = [v / 100.0 for v in _ints(args.levels, "--levels")]
+        settings = run_settings(
+            args,
+            methods,
+            need_teacher=args.teacher is not None or any(s.is_checkpoint for s in methods.values()),
+            kind=kind,
+        )
+        diag = dg.occlusion_sweep(methods, settings, args.out, levels)
+    elif kind == "memory":
+        settings = run_settings(args, methods, tasks="LR", kind=kind)
+        diag = dg.memory_zeroing(
+            methods, settings, args.out, _ints(args.zero_steps, "--zero-steps")
+        )
+    elif kind == "roi":
+        settings = run_settings(
+            args,
+            methods,
+            need_teacher=True,
+            tasks="LR",
+            stop_on_success=False,
+            max_steps=40,
+            kind=kind,
+        )
+        diag = roi_mask_diagnostic(methods, settings, args.out)
+    else:
+        control = args.control or next(iter(methods))
+        settings = run_settings(args, methods, need_teacher=args.teacher is not None, kind=kind)
+        name = "ablation" if kind == "ablation" else "staged_vs_joint"
+        diag = dg.compare_methods(methods, settings, args.out, control=control, name=name)
+    print(diag.markdown())
+    print("wrote " + ", ".join(str(p) for p in diag.paths))
+    return 0

@@ -1,0 +1,218 @@
+"""``lifd eval``: closed-loop success of policies on a suite's tasks, matched episodes.
+
+``--policy`` takes baseline names (``expert``, ``hold``, ``random``) and checkpoint folders,
+comma-separated, optionally labelled (``staged=runs/staged``). The trivially bad baselines of
+``--baselines`` (hold still, random actions) run beside them on the same episodes. Results go to
+``<out>/eval.json`` and ``<out>/eval.md``, every rollout into the episode store
+``<out>/rollouts`` and videos of chosen episodes into ``<out>/videos``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+from lifd.errors import ConfigError
+
+SCALE_NOTE = "paper: 3 seeds x 50 rollouts per task"
+
+
+def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action is private
+    """Registers ``lifd eval``."""
+    parser = sub.add_parser(
+        "eval",
+        help="closed-loop success rates (mean ± SE) on matched episodes",
+        description=__doc__,
+    )
+    add_run_arguments(parser, default_policy="expert")
+    parser.add_argument(
+        "--occlusion",
+        type=float,
+        default=0.0,
+        help="fraction of each policy image covered by random squares (0-0.6, default 0)",
+    )
+    parser.add_argument(
+        "--sci", action="store_true", help="also score the SCI against the checkpoint's teacher"
+    )
+    parser.set_defaults(run=run)
+
+
+def add_run_arguments(parser: argparse.ArgumentParser, *, default_policy: str) -> None:
+    """The options shared by ``lifd eval`` and ``lifd diagnose``."""
+    parser.add_argument(
+        "--policy",
+        default=default_policy,
+        help="comma-separated: expert, hold, random, or checkpoint folders, each optionally "
+        f"LABEL=... (default {default_policy})",
+    )
+    parser.add_argument(
+        "--baselines",
+        default="hold,random",
+        help="trivially bad baselines run beside them ('none' for none; default hold,random)",
+    )
+    parser.add_argument("--suite", default="ur5e", help="the suite (default ur5e)")
+    parser.add_argument("--tasks", default=None, help="comma-separated tasks (default: all)")
+    parser.add_argument("--seeds", type=int, default=3, help="base seeds S (default 3)")
+    parser.add_argument("--rollouts", type=int, default=5, help="rollouts per task and seed (5)")
+    parser.add_argument("--workers", type=int, default=1, help="rollout processes (default 1)")
+    parser.add_argument("--out", default="runs/eval", help="output folder (default runs/eval)")
+    parser.add_argument(
+        "--resolution",
+        default=None,
+        help="policy image N or WxH (default: the checkpoint's encoder input, else 112)",
+    )
+    parser.add_argument(
+        "--view-resolution", default=None, help="teacher view size (default: --resolution)"
+    )
+    parser.add_argument("--max-steps", type=int, default=None, help="episode step limit")
+    parser.add_argument("--teacher", default=None, help="checkpoint whose teacher gives S*_t")
+    parser.add_argument("--steps", type=int, default=None, help="J, RF steps of checkpoints")
+    parser.add_argument("--device", default="cpu", help="torch device of checkpoints (cpu)")
+    parser.add_argument("--videos", type=int, default=1, help="videos per task (seed 0; 1)")
+    parser.add_argument("--no-record", action="store_true", help="no episode store")
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace an earlier rollouts/ and videos/"
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def parse_methods(args: argparse.Namespace, *, baselines: bool = True) -> dict[str, Any]:
+    """``{label: PolicySpec}`` from ``--policy`` and ``--baselines``.
+
+    Raises:
+        ConfigError: an empty list, a missing checkpoint folder or a repeated label.
+    """
+    from lifd.eval.policies import BASELINES, PolicySpec
+
+    methods: dict[str, Any] = {}
+    items = [p.strip() for p in str(args.policy).split(",") if p.strip()]
+    if baselines and args.baselines.strip().lower() != "none":
+        items += [b.strip() for b in args.baselines.split(",") if b.strip()]
+    if not items:
+        raise ConfigError("--policy names no policy")
+    for item in items:
+        label, _, target = item.partition("=") if "=" in item else ("", "", item)
+        spec = PolicySpec(target, steps=args.steps, device=args.device)
+        spec.check()
+        name = label or spec.label
+        if name in methods:
+            if not label and not spec.is_checkpoint and name in BASELINES:
+                continue  # a baseline asked for twice (--policy hold and --baselines hold)
+            raise ConfigError(f"policy label {name!r} is used twice; label them LABEL=PATH")
+        methods[name] = spec
+    return methods
+
+
+def _checkpoints(methods: dict[str, Any]) -> list[str]:
+    return [s.name for s in methods.values() if s.is_checkpoint]
+
+
+def run_settings(
+    args: argparse.Namespace,
+    methods: dict[str, Any],
+    *,
+    need_teacher: bool = False,
+    tasks: str | None = None,
+    stop_on_success: bool = True,
+    max_steps: int | None = None,
+    kind: str = "eval",
+) -> Any:  # noqa: ANN401 - lifd.eval.diagnostics.RunSettings, imported lazily
+    """The :class:`lifd.eval.diagnostics.RunSettings` of parsed options.
+
+    Raises:
+        ConfigError: bad counts or sizes, or a teacher needed but no checkpoint to take it from.
+    """
+    from lifd.data.schema import parse_resolution
+    from lifd.eval.checkpoint import CheckpointTeacher, checkpoint_image_size
+    from lifd.eval.diagnostics import RunSettings
+    from lifd.eval.envs import EnvSpec, suite_tasks
+    from lifd.eval.latency import describe_device
+    from lifd.eval.runner import RecordOptions
+
+    for name in ("seeds", "rollouts", "workers"):
+        if getattr(args, name) < 1:
+            raise ConfigError(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if args.videos < 0:
+        raise ConfigError(f"--videos must be >= 0, got {args.videos}")
+    ckpts = _checkpoints(methods)
+    if args.resolution is not None:
+        resolution = parse_resolution(args.resolution)
+    elif ckpts:
+        side = checkpoint_image_size(ckpts[0])
+        resolution = (side, side)
+    else:
+        resolution = (112, 112)
+    views = parse_resolution(args.view_resolution) if args.view_resolution else resolution
+    teacher_path = args.teacher or (ckpts[0] if ckpts else None)
+    teacher = None
+    if need_teacher:
+        if teacher_path is None:
+            raise ConfigError(
+                f"{kind} needs the frozen teacher: give --teacher DIR or a checkpoint in --policy"
+            )
+        teacher = CheckpointTeacher(str(teacher_path), args.device)
+    env = EnvSpec(
+        suite=args.suite,
+        resolution=resolution,
+        view_resolution=views,
+        max_steps=args.max_steps if args.max_steps is not None else max_steps,
+        stop_on_success=stop_on_success,
+    )
+    out = Path(args.out)
+    record = RecordOptions(
+        store=None if args.no_record else str(out / "rollouts"),
+        video_dir=str(out / "videos") if args.videos else None,
+        videos=args.videos,
+        suite=args.suite,
+    )
+    _prepare_out(out, record, args.overwrite)
+    context = {
+        "suite": args.suite,
+        "scale": f"{args.seeds} seeds x {args.rollouts} rollouts per task ({SCALE_NOTE})",
+        "resolution": f"{resolution[0]}x{resolution[1]}",
+        "device": describe_device(args.device) if ckpts else "cpu (no neural policy)",
+        "teacher": str(teacher_path) if teacher is not None else None,
+    }
+    return RunSettings(
+        tasks=suite_tasks(args.suite, args.tasks if args.tasks is not None else tasks),
+        env=env,
+        seeds=args.seeds,
+        rollouts=args.rollouts,
+        workers=args.workers,
+        teacher=teacher,
+        record=record,
+        progress=not args.quiet,
+        context=context,
+    )
+
+
+def _prepare_out(out: Path, record: Any, overwrite: bool) -> None:  # noqa: ANN401
+    out.mkdir(parents=True, exist_ok=True)
+    for path in (record.store, record.video_dir):
+        if path is None or not os.path.exists(path):
+            continue
+        if not overwrite:
+            raise ConfigError(f"{path} exists from an earlier run; pass --overwrite or a new --out")
+        shutil.rmtree(path)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Executes ``lifd eval``."""
+    from lifd.eval.report import summarize, summary_markdown, write_report
+    from lifd.eval.rollout import Perturbation
+
+    methods = parse_methods(args)
+    settings = run_settings(args, methods, need_teacher=args.sci)
+    perturbation = Perturbation(occlusion=args.occlusion)
+    results = settings.run(methods, [perturbation])
+    summary = summarize(results, **settings.context)
+    text = summary_markdown(summary, "Evaluation")
+    jpath, mpath = write_report(args.out, summary, text, "eval")
+    print(text)
+    print(f"wrote {jpath} and {mpath}")
+    if settings.record is not None and settings.record.store is not None:
+        print(f"rollouts recorded in {settings.record.store}")
+    return 0
