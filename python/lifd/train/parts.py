@@ -1,0 +1,163 @@
+"""Loading the frozen stages and preparing a demo store's caches for the later stages.
+
+Each later stage starts from files of the earlier ones: ``encoder.safetensors`` (stage 1,
+:mod:`lifd.train.look`), ``teacher.safetensors`` (stage 2, :mod:`lifd.train.teacher`),
+``imagine.safetensors`` (stage 3, :mod:`lifd.train.imagine`). A missing file means the module as
+initialised from the seed (an unadapted encoder, an untrained teacher), said on the console.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import torch
+from safetensors.torch import load_file
+from torch import Tensor, nn
+
+from lifd.config import LifdConfig
+from lifd.do.language import LanguageEncoder
+from lifd.errors import CheckpointError
+from lifd.imagine.model import Imagine
+from lifd.look.encoder import LookEncoder
+from lifd.look.teacher import Teacher
+from lifd.train.cache import build_frames, build_targets, module_fingerprint
+from lifd.train.distributed import Dist
+
+__all__ = [
+    "Caches",
+    "LanguageChoice",
+    "frozen_encoder",
+    "frozen_teacher",
+    "load_module",
+    "prepare_caches",
+]
+
+LanguageChoice = Literal["minilm", "hashed"]
+"""``minilm``: the packaged sentence encoder (DESIGN); ``hashed``: a deterministic stand-in for
+tests and machines without the package."""
+
+
+def load_module(module: nn.Module, path: str | os.PathLike[str], what: str) -> None:
+    """Load a safetensors state dict into ``module`` strictly.
+
+    Raises:
+        CheckpointError: the file is missing or does not fit (keys named).
+    """
+    try:
+        state = load_file(path)
+    except (OSError, ValueError) as exc:
+        raise CheckpointError(f"cannot read the {what} weights {str(path)!r}: {exc}") from exc
+    own = module.state_dict()
+    missing = sorted(set(own) - set(state))
+    bad = [k for k in own if k in state and state[k].shape != own[k].shape]
+    if missing or bad:
+        raise CheckpointError(
+            f"{str(path)!r} does not fit the {what} of this config: missing {missing[:5]}, "
+            f"mis-shaped {bad[:5]}"
+        )
+    module.load_state_dict({k: state[k] for k in own}, strict=True)
+
+
+def frozen_encoder(config: LifdConfig, path: str | os.PathLike[str] | None) -> LookEncoder:
+    """E with the stage-1 weights (the heads are not needed), frozen, in eval mode."""
+    torch.manual_seed(config.train.seed)
+    encoder = LookEncoder(config.encoder, heads=())
+    if path is not None:
+        load_module(encoder, path, "encoder")
+    elif config.encoder.weights:
+        encoder.load_backbone(config.encoder.weights)
+    encoder.freeze()
+    return encoder
+
+
+def frozen_teacher(config: LifdConfig, path: str | os.PathLike[str] | None) -> Teacher:
+    """A_phi with the stage-2 weights (online, predictor and EMA target), frozen."""
+    torch.manual_seed(config.train.seed + 1)
+    teacher = Teacher(config.teacher, config.d, half_blind=config.ablation.half_blind_teacher)
+    if path is not None:
+        load_module(teacher, path, "teacher")
+    teacher.requires_grad_(False)
+    teacher.eval()
+    return teacher
+
+
+def fresh_imagine(config: LifdConfig) -> Imagine:
+    """Imagine initialised from ``train.seed`` (the same init for every stage and variant)."""
+    torch.manual_seed(config.train.seed + 2)
+    return Imagine(config)
+
+
+@dataclass(frozen=True)
+class Caches:
+    """The cache folders of one demo store (see :mod:`lifd.train.cache`)."""
+
+    frames: Path
+    views: Path
+    targets: Path | None
+
+
+def prepare_caches(
+    config: LifdConfig,
+    store: str | os.PathLike[str],
+    cache_root: Path,
+    encoder: LookEncoder,
+    teacher: Teacher | None,
+    *,
+    language: LanguageChoice,
+    where: Dist,
+    progress: bool,
+) -> Caches:
+    """Build (rank 0) or wait for (other ranks) the frames, views and targets caches.
+
+    Args:
+        config: ``encoder.image_size`` and ``policy`` (language width).
+        store: the demo store folder.
+        cache_root: where the caches live.
+        encoder: the frozen E.
+        teacher: the frozen teacher, or None to skip the targets.
+        language: which sentence encoder gives ``e_L``.
+        where: the process group.
+        progress: show progress bars.
+
+    Returns:
+        The cache folders.
+    """
+    lang = LanguageEncoder(config.policy, backend=language)
+    device = next(encoder.parameters()).device
+
+    def encode(images: Tensor) -> Tensor:
+        out: Tensor = encoder.encode(images.to(device)).float().cpu()
+        return out
+
+    def targets(views: Tensor) -> Tensor:
+        assert teacher is not None
+        out: Tensor = teacher.targets(views.to(device)).float().cpu()
+        return out
+
+    def build() -> Caches:
+        frames, views = build_frames(
+            store,
+            cache_root,
+            encode,
+            module_fingerprint(encoder),
+            config.encoder.image_size,
+            lang.encode_one,
+            lang.model_id,
+            progress=progress,
+        )
+        tgt = (
+            None
+            if teacher is None
+            else build_targets(frames, views, targets, module_fingerprint(teacher))
+        )
+        return Caches(frames, views, tgt)
+
+    if where.is_main:
+        caches = build()
+        where.barrier()
+        return caches
+    where.barrier()
+    return build()  # finds every folder rank 0 wrote
