@@ -139,6 +139,21 @@ def test_reset_restarts_the_episode() -> None:
     assert policy.instruction == "open the drawer"
 
 
+def test_seed_takes_effect_at_the_next_reset() -> None:
+    policy, other = make_policy(), make_policy(seed=5)
+    policy.seed(5)
+    policy.reset()
+    np.testing.assert_array_equal(policy.act(observation(0)), other.act(observation(0)))
+    assert policy.diagnostics is not None
+    assert other.diagnostics is not None
+    baseline = make_policy()  # seed 0: other noise, other scene tokens
+    baseline.act(observation(0))
+    assert baseline.diagnostics is not None
+    assert not torch.equal(baseline.diagnostics.scene, policy.diagnostics.scene)
+    with pytest.raises(InvalidInputError, match="seed must be"):
+        policy.seed(1.5)  # type: ignore[arg-type]
+
+
 def test_steps_and_cfg_weight_change_the_sampling_path() -> None:
     model = tiny_model()
     policy = make_policy(model)

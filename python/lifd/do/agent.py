@@ -23,6 +23,7 @@ Our readings, where the brief leaves room:
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -34,6 +35,7 @@ import torch.nn.functional as F  # noqa: N812
 from numpy.typing import NDArray
 from torch import Tensor
 
+from lifd.config import PolicyConfig
 from lifd.do.language import LanguageEncoder
 from lifd.errors import InvalidDtypeError, InvalidInputError, NonFiniteError, ShapeError
 from lifd.model import LifdModel
@@ -71,8 +73,8 @@ class LifdPolicy:
         steps: J Euler steps; None for ``imagine.euler_steps``. Settable later.
         cfg_weight: guidance weight w; None for the config's (0 under ``no_cfg``). Settable.
         device: where the model runs.
-        language: the instruction encoder; None builds the configured one
-            (all-MiniLM-L6-v2, offline) on the first instruction.
+        language: the instruction encoder; None uses the configured one (all-MiniLM-L6-v2,
+            offline), built on the first instruction and shared by every policy of the process.
         seed: seed of the start-noise generator (re-applied by :meth:`reset`); None draws from
             torch's global generator.
         sampler: ``"fast"`` (the default) or ``"naive"`` (the reference sampler).
@@ -174,6 +176,19 @@ class LifdPolicy:
             self._generator = None
         else:
             self._generator = torch.Generator(device=self.device).manual_seed(self._seed)
+
+    def seed(self, value: int | None) -> None:
+        """Set the start-noise seed that the next :meth:`reset` applies.
+
+        Evaluation calls this with each episode's seed, so that every arm of a comparison
+        draws the same noise.
+
+        Args:
+            value: the seed, or None for torch's global generator.
+        """
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
+            raise InvalidInputError(f"seed must be an int or None, got {value!r}")
+        self._seed = value
 
     def zero_memory(self) -> None:
         """Zero the memory only (the memory-zeroing diagnostic); noise and step count go on."""
@@ -278,7 +293,7 @@ class LifdPolicy:
         cached = self._embeddings.get(text)
         if cached is None:
             if self._language is None:
-                self._language = LanguageEncoder(self.config.policy)
+                self._language = _shared_language(self.config.policy)
             cached = self._language.encode_one(text).to(self.device)[None]  # (1, E)
             self._embeddings[text] = cached
         return cached
@@ -304,6 +319,12 @@ class LifdPolicy:
                 "bring guidance back"
             )
         return w
+
+
+@functools.lru_cache(maxsize=4)
+def _shared_language(config: PolicyConfig) -> LanguageEncoder:
+    """One configured sentence encoder per process and config, shared by every policy."""
+    return LanguageEncoder(config)
 
 
 def _check_instruction(instruction: object) -> str:
