@@ -188,6 +188,8 @@ def test_resume_skips_finished_demos_and_refuses_other_settings(tmp_path):
     assert generate(_cfg(demos=3), out, progress=False).written == 0  # nothing left to do
     with pytest.raises(ConfigError, match="--seed 0"):
         generate(_cfg(seed=5), out, progress=False)
+    with pytest.raises(ConfigError, match=r"--views front,top, not .* --views top,front"):
+        generate(_cfg(views=("top", "front")), out, progress=False)  # same shapes, other order
     with pytest.raises(ConfigError, match="other fields"):
         generate(_cfg(resolution=(24, 24)), out, progress=False)
 

@@ -330,19 +330,22 @@ def _open_store(out: Path, fields: list[Any]) -> EpisodeStore:
         ) from exc
 
 
-def _done_jobs(store: EpisodeStore, config: GenerateConfig, suite: Suite) -> set[tuple[str, int]]:
+def _done_jobs(
+    store: EpisodeStore, config: GenerateConfig, suite: Suite, views: tuple[str, ...]
+) -> set[tuple[str, int]]:
     """(task, index) already stored; raises if the store was made with other settings."""
     done: set[tuple[str, int]] = set()
     for i in range(len(store)):
         meta = DemoMeta.from_dict(store.meta(i))
         if meta.suite != suite.name:
             continue
-        same = (meta.base_seed, meta.view_every) == (config.seed, config.view_every)
-        if not same:
+        stored = (meta.base_seed, meta.view_every, meta.cameras)
+        if stored != (config.seed, config.view_every, views):
             raise ConfigError(
                 f"{store.path} was generated with --seed {meta.base_seed} --view-every "
-                f"{meta.view_every}, not --seed {config.seed} --view-every {config.view_every}; "
-                "resume with the same settings or choose another --out"
+                f"{meta.view_every} --views {','.join(meta.cameras)}, not --seed {config.seed} "
+                f"--view-every {config.view_every} --views {','.join(views)}; resume with the "
+                "same settings or choose another --out"
             )
         done.add((meta.task, meta.index))
     return done
@@ -419,7 +422,7 @@ def generate(
     path = Path(out)
     summary = GenerateSummary(path=os.fspath(path))
     with _open_store(path, fields) as store:
-        done = _done_jobs(store, config, suite)
+        done = _done_jobs(store, config, suite, views)
         jobs = [_Job(t, i) for i in range(config.demos) for t in tasks if (t, i) not in done]
         summary.skipped = config.demos * len(tasks) - len(jobs)
         bar = tqdm(total=len(jobs), unit="demo", disable=not progress, desc="demos")
