@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -261,6 +262,15 @@ def test_actions_and_proprio_are_normalised_with_the_model_statistics() -> None:
     proprio = torch.as_tensor(obs["proprio"]) * p_std + p_mean  # type: ignore[arg-type]
     out = scaled.act({**obs, "proprio": proprio.numpy()})
     np.testing.assert_allclose(out, raw * a_std.numpy() + a_mean.numpy(), rtol=1e-4, atol=1e-4)
+
+
+def test_a_saved_and_loaded_model_acts_identically(tmp_path: Path) -> None:
+    model = tiny_model(seed=2)
+    model.set_normalization(action_mean=torch.randn(7), proprio_std=torch.rand(13) + 0.5)
+    loaded = LifdModel.load(model.save(tmp_path / "model"), preset="tiny")
+    first, second = make_policy(model), make_policy(loaded)
+    for seed in (0, 1, 2):
+        np.testing.assert_array_equal(first.act(observation(seed)), second.act(observation(seed)))
 
 
 def test_ablation_settings_in_the_policy() -> None:
