@@ -177,12 +177,16 @@ def record_episode(
     suite: Suite,
     env: SuiteEnv,
     expert: Expert,
+    task: str,
     seed: int,
     views: Sequence[str],
     view_every: int,
     view_size: tuple[int, int],
 ) -> tuple[bool, str, dict[str, Any], dict[str, NDArray[Any]], dict[str, NDArray[Any]] | None]:
-    """Runs one expert episode and records it.
+    """Runs one expert episode of ``task`` from reset seed ``seed`` and records it.
+
+    Step ``t`` holds the observation at ``t`` (training views rendered from that same state)
+    and the action the expert took after seeing it.
 
     Returns:
         (success, instruction, extras, steps, views) as in :class:`EpisodeData`.
@@ -191,7 +195,7 @@ def record_episode(
 
     obs, info = suite.reset(env, seed)
     expert.reset()
-    instruction = suite.instruction("", info)
+    instruction = suite.instruction(task, info)
     extras = suite.episode_extras(env)
     rgb: list[NDArray[np.uint8]] = []
     proprio: list[NDArray[np.float32]] = []
@@ -266,7 +270,7 @@ class _Worker:
         for attempt in range(cfg.max_attempts):
             seed = (first + attempt) % 2**31
             ok, instruction, extras, steps, views = record_episode(
-                self.suite, env, expert, seed, self.views, cfg.view_every, cfg.views_size
+                self.suite, env, expert, job.task, seed, self.views, cfg.view_every, cfg.views_size
             )
             if ok or attempt == cfg.max_attempts - 1:
                 return EpisodeData(
