@@ -45,3 +45,9 @@ def test_diagnose_memory_needs_a_policy_with_memory(tmp_path, capsys):
     args = ["diagnose", "memory", "--policy", "hold", "--seeds", "1", "--rollouts", "1"]
     assert main([*args, "--out", str(tmp_path), "--no-record", "--videos", "0", "--quiet"]) == 2
     assert "zero_memory" in capsys.readouterr().err
+
+
+def test_diagnose_ablation_names_an_unknown_control(tmp_path, capsys):
+    args = ["diagnose", "ablation", "--policy", "hold,random", "--control", "full"]
+    assert main([*args, "--out", str(tmp_path)]) == 2
+    assert "--control 'full'" in capsys.readouterr().err

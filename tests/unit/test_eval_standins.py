@@ -36,6 +36,7 @@ class FakeEnvSpec:
     threshold: float = 0.65
     max_steps: int = 30
     size: int = 32
+    proprio_dim: int = 3
 
     def make(self, task):
         return FakeEnv(task, self)
@@ -56,7 +57,7 @@ class FakeEnv:
         rgb = np.full((self.spec.size, self.spec.size, 3), 255, dtype=np.uint8)
         return {
             "rgb": rgb,
-            "proprio": np.array([self.t, 0, 0], dtype=np.float32),
+            "proprio": np.eye(1, self.spec.proprio_dim, dtype=np.float32)[0] * self.t,
             "instruction": f"do {self.task}",
         }
 

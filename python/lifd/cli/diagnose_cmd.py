@@ -25,6 +25,10 @@ def _ints(text: str, what: str) -> list[int]:
         raise ConfigError(f"{what} must be comma-separated integers, got {text!r}") from None
 
 
+def _any_checkpoint(methods: dict[str, Any]) -> bool:
+    return any(s.is_checkpoint for s in methods.values())
+
+
 def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action is private
     """Registers ``lifd diagnose``."""
     parser = sub.add_parser(
@@ -60,7 +64,10 @@ def run(args: argparse.Namespace) -> int:
             steps=_ints(args.j, "--j"),
             repeats=args.repeats,
             device=args.device,
-            context={**settings.context, "policy": label},
+            context={
+                **{k: v for k, v in settings.context.items() if k != "scale"},
+                "policy": label,
+            },
         )
     elif kind == "sci":
         diag = dg.sci_diagnostic(
@@ -71,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
         settings = run_settings(
             args,
             methods,
-            need_teacher=args.teacher is not None or any(s.is_checkpoint for s in methods.values()),
+            need_teacher=args.teacher is not None or _any_checkpoint(methods),
             kind=kind,
         )
         diag = dg.occlusion_sweep(methods, settings, args.out, levels)
@@ -93,7 +100,12 @@ def run(args: argparse.Namespace) -> int:
         diag = roi_mask_diagnostic(methods, settings, args.out)
     else:
         control = args.control or next(iter(methods))
-        settings = run_settings(args, methods, need_teacher=args.teacher is not None, kind=kind)
+        if control not in methods:
+            raise ConfigError(f"--control {control!r} is not one of {list(methods)}")
+        if args.teacher is None and methods[control].is_checkpoint:
+            args.teacher = methods[control].name  # one frozen teacher for every variant
+        has_teacher = args.teacher is not None
+        settings = run_settings(args, methods, need_teacher=has_teacher, kind=kind)
         name = "ablation" if kind == "ablation" else "staged_vs_joint"
         diag = dg.compare_methods(methods, settings, args.out, control=control, name=name)
     print(diag.markdown())

@@ -22,6 +22,7 @@ from lifd.errors import CheckpointError, ConfigError, ShapeError
 
 if TYPE_CHECKING:
     from lifd.do.agent import LifdPolicy
+    from lifd.do.language import LanguageEncoder
     from lifd.model import LifdModel
 
 __all__ = ["CheckpointTeacher", "checkpoint_image_size", "load_model", "load_policy"]
@@ -70,7 +71,11 @@ def checkpoint_image_size(path: str | os.PathLike[str]) -> int:
 
 
 def load_policy(
-    path: str | os.PathLike[str], *, steps: int | None = None, device: str = "cpu"
+    path: str | os.PathLike[str],
+    *,
+    steps: int | None = None,
+    device: str = "cpu",
+    language: LanguageEncoder | None = None,
 ) -> LifdPolicy:
     """A `lifd.do.agent.LifdPolicy` over a checkpoint (its noise seeded, re-seeded per reset).
 
@@ -78,6 +83,7 @@ def load_policy(
         path: the model folder.
         steps: J (None: the config's).
         device: the torch device.
+        language: the instruction encoder (None: the configured one, built on first use).
 
     Raises:
         ConfigError: no such folder.
@@ -85,7 +91,8 @@ def load_policy(
     """
     from lifd.do.agent import LifdPolicy
 
-    return LifdPolicy(load_model(path, device), steps=steps, device=device, seed=0)
+    model = load_model(path, device)
+    return LifdPolicy(model, steps=steps, device=device, seed=0, language=language)
 
 
 @dataclass(frozen=True)

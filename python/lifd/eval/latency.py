@@ -112,7 +112,7 @@ def latency_sweep(
                     policy.reset(instruction=obs["instruction"])
             median = statistics.median(times) * 1e3
             mean = statistics.fmean(times) * 1e3
-            rows.append([int(j), round(median, 2), round(mean, 2), round(1e3 / median, 2)])
+            rows.append([int(j), f"{median:.1f}", f"{mean:.1f}", f"{1e3 / median:.2f}"])
             data["results"].append(
                 {
                     "J": int(j),
@@ -134,7 +134,8 @@ def latency_sweep(
             "untimed ones; updates/s = 1000 / median latency."
         ],
     )
-    series = {"median latency": ([float(r[1]) for r in rows], [float("nan")] * len(rows))}  # type: ignore[arg-type]
+    medians = [float(r["median_ms"]) for r in data["results"]]
+    series = {"median latency": (medians, [float("nan")] * len(rows))}
     diag.paths.append(
         bar_plot(
             Path(out_dir) / "latency.png",
