@@ -6,7 +6,8 @@ their instructions, builds an environment for a task at a resolution with a set 
 views, seeds episodes, builds the scripted expert, and turns an observation into the stored
 ``(rgb, proprio)`` pair (the layout of `lifd.data.schema`).
 
-Built in: ``"ur5e"`` (:class:`UR5eSuite`, the four tabletop families OM/SA/HTR/LR). Other
+Built in: ``"ur5e"`` (:class:`UR5eSuite`, the four tabletop families OM/SA/HTR/LR) and
+``"metaworld"`` (`lifd.envs.metaworld.suite.MetaWorldSuite`, MetaWorld v3). Other
 worlds add a line to `_BUILTIN` (``name -> "module:attribute"``, imported on first use, so
 spawned worker processes find it too) or call :func:`register_suite` at run time.
 
@@ -160,6 +161,7 @@ SuiteEntry = str | Callable[[], Suite]
 first use) or a picklable zero-argument callable."""
 
 _BUILTIN: dict[str, str] = {
+    "metaworld": "lifd.envs.metaworld.suite:MetaWorldSuite",
     "ur5e": "lifd.envs.suite:UR5eSuite",
 }
 _REGISTERED: dict[str, SuiteEntry] = {}
