@@ -112,9 +112,10 @@ class Diagnostic:
     def markdown(self) -> str:
         """The table and notes as Markdown."""
         lines = [f"# Diagnostic: {self.name}", ""]
-        for k, v in self.data.get("context", {}).items():
-            lines.append(f"- **{k}**: {v}")
-        lines += ["", markdown_table(self.header, self.rows), ""]
+        context = self.data.get("context", {})
+        lines += [f"- **{k}**: {v}" for k, v in context.items()]
+        lines += [""] if context else []
+        lines += [markdown_table(self.header, self.rows), ""]
         lines += self.notes
         return "\n".join(lines) + "\n"
 

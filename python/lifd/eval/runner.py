@@ -17,6 +17,7 @@ import atexit
 import concurrent.futures as cf
 import multiprocessing
 import os
+import sys
 from collections.abc import Hashable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -161,6 +162,9 @@ def _init_worker(threads: int) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(threads)
+    torch = sys.modules.get("torch")  # imported while preparing the worker: set it directly
+    if torch is not None:
+        torch.set_num_threads(threads)
 
 
 def _slug(text: str) -> str:
