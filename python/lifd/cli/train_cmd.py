@@ -1,4 +1,10 @@
-"""``lifd train``: run one training stage (``look``: geometric adaptation of the encoder)."""
+"""``lifd train``: run one training stage or a whole schedule.
+
+``look`` (geometric adaptation of E) and ``teacher`` (A_phi by self-distillation) train on
+procedural scenes; ``imagine``, ``policy``, ``joint`` and ``staged`` read a demo store
+(``--store``, see :mod:`lifd.data.schema`). Every stage resumes a run found in ``--out`` unless
+``--fresh`` is given; the recurrent stages run under ``torchrun`` as DDP (one process per device).
+"""
 
 from __future__ import annotations
 
@@ -10,7 +16,8 @@ from lifd.cli.config_cmd import add_config_arguments, resolve
 from lifd.cli.table import format_table
 from lifd.errors import ConfigError
 
-STAGES = ("look", "teacher")
+STAGES = ("look", "teacher", "imagine", "policy", "staged", "joint")
+_STORE_STAGES = ("imagine", "policy", "staged", "joint")
 
 # Metrics shown in the before/after table, with their labels.
 _TEACHER_SHOWN: tuple[tuple[str, str], ...] = (
@@ -31,11 +38,55 @@ _SHOWN: tuple[tuple[str, str], ...] = (
 
 def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action is private
     """Registers ``lifd train``."""
-    parser = sub.add_parser("train", help="train a stage (look, teacher)")
+    parser = sub.add_parser(
+        "train", help="train a stage (look, teacher, imagine, policy) or a schedule (staged, joint)"
+    )
     parser.add_argument(
         "stage",
         choices=STAGES,
-        help="look: LoRA + heads on multi-view geometry; teacher: A_phi by self-distillation",
+        help="look: LoRA + heads on multi-view geometry; teacher: A_phi by self-distillation; "
+        "imagine: RF completion with memory toward the frozen teacher; policy: slots + Do on "
+        "the frozen Imagine; staged: look -> teacher -> imagine -> policy; joint: everything "
+        "after E together",
+    )
+    parser.add_argument(
+        "--store", metavar="DIR", default=None, help="demo store (imagine, policy, staged, joint)"
+    )
+    parser.add_argument(
+        "--teacher",
+        metavar="PATH",
+        default=None,
+        help="imagine/policy: the stage-2 teacher.safetensors (default runs/teacher-<preset>/)",
+    )
+    parser.add_argument(
+        "--imagine",
+        metavar="PATH",
+        default=None,
+        help="policy: the stage-3 imagine.safetensors (default runs/imagine-<preset>/)",
+    )
+    parser.add_argument(
+        "--window", type=int, default=None, help="steps per window T (train.window)"
+    )
+    parser.add_argument(
+        "--look-steps", type=int, default=None, help="staged: stage-1 steps (default --steps)"
+    )
+    parser.add_argument(
+        "--scene-steps", type=int, default=4, help="policy: Euler steps J of the cached scenes"
+    )
+    parser.add_argument(
+        "--held-out", type=float, default=0.2, help="fraction of episodes held out (default 0.2)"
+    )
+    parser.add_argument(
+        "--cache", metavar="DIR", default=None, help="feature caches (default <out>/cache)"
+    )
+    parser.add_argument(
+        "--language",
+        choices=("minilm", "hashed"),
+        default="minilm",
+        help="instruction encoder: the packaged all-MiniLM-L6-v2, or a hashed stand-in",
+    )
+    parser.add_argument(
+        "--checkpoint-every", type=int, default=50, help="steps between checkpoints (default 50)"
     )
     parser.add_argument(
         "--encoder",
@@ -54,6 +105,11 @@ def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action i
     parser.add_argument(
         "--fresh", action="store_true", help="start over instead of resuming a run in --out"
     )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="resume the run in --out (the default; kept for explicitness, --fresh overrides)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     add_config_arguments(parser)
     parser.set_defaults(run=run)
@@ -62,11 +118,15 @@ def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action i
 def run(args: argparse.Namespace) -> int:
     """Executes ``lifd train``."""
     cfg = resolve(args)
-    for name in ("steps", "batch_size", "views"):
+    for name in ("steps", "batch_size", "views", "window", "scene_steps", "checkpoint_every"):
         value = getattr(args, name)
         if value is not None and value <= 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be > 0, got {value}")
+    if args.look_steps is not None and args.look_steps < 0:
+        raise ConfigError(f"--look-steps must be >= 0, got {args.look_steps}")
     out = Path(args.out or f"runs/{args.stage}-{cfg.name}")
+    if args.stage in _STORE_STAGES:
+        return _run_store_stage(args, cfg, out)
     result: Any
     if args.stage == "look":
         from lifd.train.look import train_look  # torch is imported only when training
@@ -111,3 +171,124 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(["metric", "before", "after"], rows))
     print(f"wrote {out}/ ({files}, report.json, metrics.jsonl)")
     return 0
+
+
+def _default(given: str | None, path: str, what: str) -> str | None:
+    if given is not None:
+        return given
+    if Path(path).is_file():
+        return path
+    print(f"no {what} given or found at {path}: starting from an untrained one")
+    return None
+
+
+def _run_store_stage(args: argparse.Namespace, cfg: Any, out: Path) -> int:  # noqa: ANN401
+    """``imagine``, ``policy``, ``joint`` and ``staged`` on a demo store."""
+    if args.store is None:
+        raise ConfigError(f"lifd train {args.stage} needs --store DIR (a demo store)")
+    if not Path(args.store).is_dir():
+        raise ConfigError(f"--store {args.store!r} is not a folder")
+    if not 0.0 <= args.held_out < 1.0:
+        raise ConfigError(f"--held-out must be in [0, 1), got {args.held_out}")
+    from lifd.train.distributed import init_from_env, shutdown
+
+    where = init_from_env()
+    common: dict[str, Any] = {
+        "steps": args.steps,
+        "batch_size": args.batch_size,
+        "window": args.window,
+        "held_out": args.held_out,
+        "language": args.language,
+        "resume": not args.fresh,
+        "checkpoint_every": args.checkpoint_every,
+        "progress": not args.quiet and where.is_main,
+        "where": where,
+    }
+    name = cfg.name
+    try:
+        if args.stage == "staged":
+            from lifd.train.staged import train_staged
+
+            run = train_staged(
+                cfg,
+                args.store,
+                out,
+                look_steps=args.look_steps,
+                scene_steps=args.scene_steps,
+                **common,
+            )
+            if where.is_main:
+                _print_staged(run.report, out)
+            return 0
+        common["cache_dir"] = args.cache
+        encoder = _default(args.encoder, f"runs/look-{name}/encoder.safetensors", "encoder")
+        result: Any
+        if args.stage == "imagine":
+            from lifd.train.imagine import train_imagine
+
+            teacher = _default(args.teacher, f"runs/teacher-{name}/teacher.safetensors", "teacher")
+            result = train_imagine(
+                cfg, args.store, out, encoder_path=encoder, teacher_path=teacher, **common
+            )
+        elif args.stage == "policy":
+            from lifd.train.policy import train_policy
+
+            teacher = _default(args.teacher, f"runs/teacher-{name}/teacher.safetensors", "teacher")
+            imagine = _default(args.imagine, f"runs/imagine-{name}/imagine.safetensors", "Imagine")
+            result = train_policy(
+                cfg,
+                args.store,
+                out,
+                encoder_path=encoder,
+                teacher_path=teacher,
+                imagine_path=imagine,
+                scene_steps=args.scene_steps,
+                **common,
+            )
+        else:
+            from lifd.train.joint import train_joint
+
+            result = train_joint(
+                cfg, args.store, out, encoder_path=encoder, scene_steps=args.scene_steps, **common
+            )
+    finally:
+        shutdown()
+    if not where.is_main:
+        return 0
+    if result.resumed_from is not None:
+        print(f"resumed at step {result.resumed_from}")
+    keys = sorted(set(result.before) & set(result.after))
+    rows = [[k, f"{result.before[k]:.4f}", f"{result.after[k]:.4f}"] for k in keys]
+    print(
+        f"held-out episodes, {result.steps} steps, {result.seconds:.0f} s, "
+        f"{result.samples_per_s:.1f} windows/s on {where.world} process(es):"
+    )
+    print(format_table(["metric", "before", "after"], rows))
+    print(f"wrote {out}/ (report.json, metrics.jsonl, tb/, checkpoints)")
+    return 0
+
+
+def _print_staged(report: dict[str, Any], out: Path) -> None:
+    teacher = report["teacher"]
+    rows = [
+        [label, f"{teacher['before'][key]:.4f}", f"{teacher['after'][key]:.4f}"]
+        for key, label in _TEACHER_SHOWN
+    ]
+    print("teacher, held-out views:")
+    print(format_table(["metric", "before", "after"], rows))
+    sci = report["sci"]
+    print("SCI of generated tokens vs the teacher, held-out episodes (lower is better):")
+    print(
+        format_table(
+            ["Imagine", "SCI"],
+            [
+                ["untrained", f"{sci['untrained']:.4f}"],
+                ["FiLM-only ablation (same steps)", f"{sci['film_only']:.4f}"],
+                ["trained", f"{sci['trained']:.4f}"],
+            ],
+        )
+    )
+    l1 = report["policy_l1"]
+    print("policy validation L1 (eq. 8, action units):")
+    print(format_table(["before", "after"], [[f"{l1['before']:.4f}", f"{l1['after']:.4f}"]]))
+    print(f"wrote {out}/report.json")

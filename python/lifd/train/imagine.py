@@ -1,0 +1,296 @@
+"""Stage 3: Imagine, completion with memory toward the frozen teacher (``lifd train imagine``).
+
+Shapes: B windows, T steps per window, N LST tokens, M scene tokens, d width.
+
+E and the teacher are frozen, so the LST of every frame and ``S*_t`` of every training-view step
+come from caches (:mod:`lifd.train.cache`). Each optimiser step draws B windows of T steps
+(truncated BPTT): the memory starts at zero, runs ``m_t = GRU(T_t, m_{t-1})`` over the window
+with gradients through time, and at every step that has a teacher target the RF loss of eq. 6
+(or, under ``ablation.film_only``, the readout's MSE) is taken toward ``S*_t``; the window's loss
+is the mean over its target steps.
+
+Held-out episodes are scored before and after: the loss on fixed draws and the SCI of sampled
+``Ŝ_t`` against ``S*_t`` (through :mod:`lifd.sci`, the Rust core), memory carried from each
+episode's first step as deployed.
+
+Output folder: ``metrics.jsonl``, ``tb/``, ``ckpt-*/`` (resumable), ``imagine.safetensors``,
+``config.yaml``, ``report.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from lifd.config import LifdConfig
+from lifd.config import save as save_config
+from lifd.errors import InvalidInputError
+from lifd.imagine.model import Imagine, ImagineContext
+from lifd.sci import scene_contradiction
+from lifd.train.checkpoint import save_tensors_atomic
+from lifd.train.distributed import Dist, init_from_env
+from lifd.train.loop import train_loop
+from lifd.train.parts import (
+    LanguageChoice,
+    fresh_imagine,
+    frozen_encoder,
+    frozen_teacher,
+    prepare_caches,
+)
+from lifd.train.windows import TrainData, WindowBatch
+
+__all__ = [
+    "ImagineObjective",
+    "ImagineRun",
+    "evaluate_imagine",
+    "imagine_window_loss",
+    "train_imagine",
+]
+
+
+@dataclass
+class ImagineRun:
+    """What a stage-3 run did (held-out metrics before and after, steps, wall time)."""
+
+    out_dir: Path
+    steps: int
+    before: dict[str, float]
+    after: dict[str, float]
+    seconds: float
+    samples_per_s: float
+    resumed_from: int | None = None
+
+
+def imagine_window_loss(
+    imagine: Imagine,
+    lst: Tensor,
+    target: Tensor,
+    mask: Tensor,
+    generator: torch.Generator | None,
+) -> tuple[Tensor, Tensor]:
+    """The completion loss of a batch of windows, memory run through each window.
+
+    Args:
+        imagine: the model (its mode decides condition dropout).
+        lst: (B, T, N, d) LST of the frames.
+        target: (B, T, M, d) ``S*_t``.
+        mask: (B, T) bool, the steps with a target.
+        generator: randomness of ``u``, noise and dropout.
+
+    Returns:
+        ``(loss, count)``: the mean loss over target steps (a zero connected to the memory's
+        parameters when there is none, so DDP and autograd still see a graph) and the number
+        of target steps.
+    """
+    b, t = lst.shape[:2]
+    if target.shape[:2] != (b, t) or mask.shape != (b, t):
+        raise InvalidInputError(
+            f"target {tuple(target.shape)} and mask {tuple(mask.shape)} must start with "
+            f"(B, T) = {(b, t)} like lst"
+        )
+    memory: Tensor | None = None
+    total: Tensor | None = None
+    count = 0
+    for i in range(t):
+        memory, ctx = imagine.step(lst[:, i], memory)
+        sel = mask[:, i]
+        n = int(sel.sum())
+        if n == 0:
+            continue
+        loss = imagine.loss(ctx.lst[sel], ctx.readout[sel], target[sel, i], generator=generator)
+        total = loss * n if total is None else total + loss * n
+        count += n
+    assert memory is not None
+    if total is None:
+        return memory.sum() * 0.0, torch.zeros((), device=lst.device)
+    return total / count, torch.tensor(float(count), device=lst.device)
+
+
+class ImagineObjective(nn.Module):
+    """Stage 3's objective as a module (so DDP can wrap it)."""
+
+    def __init__(self, imagine: Imagine) -> None:
+        super().__init__()
+        self.imagine = imagine
+
+    def forward(
+        self, batch: WindowBatch, generator: torch.Generator
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """``(loss, {"targets": count})`` of one batch of windows."""
+        assert batch.target is not None
+        assert batch.target_mask is not None
+        loss, count = imagine_window_loss(
+            self.imagine, batch.lst, batch.target, batch.target_mask, generator
+        )
+        return loss, {"targets": count}
+
+
+@torch.no_grad()
+def evaluate_imagine(
+    imagine: Imagine,
+    data: TrainData,
+    episodes: np.ndarray[Any, np.dtype[np.int64]],
+    *,
+    steps: int | None = None,
+    seed: int = 0,
+    warmup: int | None = None,
+) -> dict[str, float]:
+    """Held-out scores of Imagine (eval mode; the previous mode is restored).
+
+    Whole episodes run with memory from their first step; at each step with a teacher target
+    ``Ŝ_t`` is sampled (J = ``steps``, default ``imagine.euler_steps``) from a fixed seed.
+
+    Returns:
+        ``sci``: SCI of ``Ŝ_t`` against ``S*_t`` (Hungarian-matched cosine, eq. 19) over the
+        target steps ``t >= warmup`` (default ``sci.warmup``; all target steps when none is that
+        late), pooled over episodes; ``loss``: the completion loss with fixed noise and ``u``;
+        ``targets``: how many steps were scored.
+    """
+    was = imagine.training
+    imagine.eval()
+    device = next(imagine.parameters()).device
+    batch = data.episodes_whole(episodes).to(device)
+    assert batch.target is not None
+    assert batch.target_mask is not None
+    warm = imagine.config.sci.warmup if warmup is None else warmup
+    gen = torch.Generator(device=device).manual_seed(seed)
+    gen_tokens, teacher_tokens, late, losses = [], [], [], []
+    memory: Tensor | None = None
+    for t in range(batch.lst.shape[1]):
+        memory, ctx = imagine.step(batch.lst[:, t], memory)
+        sel = batch.target_mask[:, t]
+        if not bool(sel.any()):
+            continue
+        sub = ImagineContext(ctx.lst[sel], ctx.readout[sel])
+        gen_tokens.append(imagine.sample(sub, steps, generator=gen))
+        teacher_tokens.append(batch.target[sel, t])
+        late.append(torch.full((int(sel.sum()),), t >= warm))
+        losses.append(
+            float(imagine.loss(sub.lst, sub.readout, batch.target[sel, t], generator=gen))
+            * int(sel.sum())
+        )
+    imagine.train(was)
+    if not gen_tokens:
+        raise InvalidInputError("the held-out episodes have no step with a teacher target")
+    g = torch.cat(gen_tokens).double().cpu().numpy()
+    s = torch.cat(teacher_tokens).double().cpu().numpy()
+    keep = torch.cat(late).numpy()
+    if keep.any():
+        g, s = g[keep], s[keep]
+    sci = scene_contradiction(g, s, warmup=0).sci
+    count = sum(len(x) for x in teacher_tokens)
+    return {"sci": sci, "loss": sum(losses) / count, "targets": float(len(g))}
+
+
+def train_imagine(
+    config: LifdConfig,
+    store: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    *,
+    encoder_path: str | os.PathLike[str] | None = None,
+    teacher_path: str | os.PathLike[str] | None = None,
+    cache_dir: str | os.PathLike[str] | None = None,
+    steps: int | None = None,
+    batch_size: int | None = None,
+    window: int | None = None,
+    held_out: float = 0.2,
+    language: LanguageChoice = "minilm",
+    resume: bool = True,
+    checkpoint_every: int = 50,
+    progress: bool = True,
+    where: Dist | None = None,
+    stop_after: int | None = None,
+    evaluate: bool = True,
+) -> ImagineRun:
+    """Train Imagine toward the frozen teacher's targets on a demo store; write the run folder.
+
+    Args:
+        config: the whole config (``imagine``, ``ablation``, ``train``).
+        store: the demo store (:mod:`lifd.data.schema`).
+        out_dir: run folder; an existing run there is resumed when ``resume`` is True.
+        encoder_path: stage-1 ``encoder.safetensors`` (None: unadapted E).
+        teacher_path: stage-2 ``teacher.safetensors`` (None: an untrained teacher).
+        cache_dir: where the feature caches live (default ``<out_dir>/cache``).
+        steps: optimiser steps (default ``train.steps``).
+        batch_size: windows per step and rank (default ``train.batch_size``).
+        window: T, steps per window (default ``train.window``).
+        held_out: fraction of episodes held out for the scores.
+        language: sentence encoder for ``e_L`` (stored in the caches).
+        resume: continue from the newest checkpoint.
+        checkpoint_every: steps between checkpoints.
+        progress: progress bars.
+        where: the process group (default :func:`init_from_env`).
+        stop_after: stop after this many steps (a deliberate interruption, for tests).
+        evaluate: score held-out episodes before and after.
+
+    Returns:
+        An :class:`ImagineRun`.
+    """
+    started = time.perf_counter()
+    where = init_from_env() if where is None else where
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    steps = config.train.steps if steps is None else steps
+    batch_size = config.train.batch_size if batch_size is None else batch_size
+    window = config.train.window if window is None else window
+    encoder = frozen_encoder(config, encoder_path).to(where.device)
+    teacher = frozen_teacher(config, teacher_path).to(where.device)
+    caches = prepare_caches(
+        config,
+        store,
+        Path(cache_dir) if cache_dir is not None else out / "cache",
+        encoder,
+        teacher,
+        language=language,
+        where=where,
+        progress=progress and where.is_main,
+    )
+    data = TrainData(caches.frames, caches.targets, held_out=held_out, seed=config.train.seed)
+    imagine = fresh_imagine(config).to(where.device).train()
+    held = data.held_out_episodes if len(data.held_out_episodes) else data.train_episodes
+    before = evaluate_imagine(imagine, data, held) if evaluate else {}
+    result = train_loop(
+        config=config,
+        objective=ImagineObjective(imagine),
+        trained=imagine,
+        params=[p for p in imagine.parameters() if p.requires_grad],
+        batches=lambda s: data.sample(batch_size, window, s, where.rank).to(where.device),
+        batch_size=batch_size,
+        steps=steps,
+        out=out,
+        where=where,
+        desc="imagine" + (" (film-only)" if config.ablation.film_only else ""),
+        state={"before": before},
+        resume=resume,
+        checkpoint_every=checkpoint_every,
+        progress=progress,
+        stop_after=stop_after,
+    )
+    before = result.state.get("before", before)
+    after = evaluate_imagine(imagine, data, held) if evaluate else {}
+    seconds = time.perf_counter() - started
+    rate = result.samples / max(result.seconds, 1e-9)
+    if where.is_main:
+        save_tensors_atomic(imagine.state_dict(), out / "imagine.safetensors")
+        save_config(config, out / "config.yaml")
+        report: dict[str, Any] = {
+            "steps": steps,
+            "resumed_from": result.resumed_from,
+            "device": str(where.device),
+            "world_size": where.world,
+            "film_only": config.ablation.film_only,
+            "before": before,
+            "after": after,
+            "samples_per_s": rate,
+            "seconds": seconds,
+        }
+        (out / "report.json").write_text(json.dumps(report, indent=1))
+    return ImagineRun(out, steps, before, after, seconds, rate, result.resumed_from)
