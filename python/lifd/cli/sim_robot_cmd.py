@@ -99,6 +99,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--timing", action="store_true", help="print the tick timing (JSON) on exit"
     )
+    parser.add_argument(
+        "--timing-json",
+        metavar="PATH",
+        help="record each RTDE session's command timing; written as JSON to PATH on exit",
+    )
 
 
 def config_from_args(args: argparse.Namespace) -> Any:  # noqa: ANN401 - avoids a heavy import
@@ -165,6 +170,10 @@ def run(args: argparse.Namespace) -> int:
     from lifd.control.sim_server import SimServer
 
     cfg = config_from_args(args)
+    if args.timing_json:
+        from lifd.control import sim_timing
+
+        sim_timing.enable(args.timing_json)
     server = SimServer(cfg)
     try:
         server.start()
@@ -193,6 +202,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         timing = server.controller.timing()
         server.close()
+        if args.timing_json:
+            sim_timing.write()
     if args.timing:
         print(json.dumps(timing), flush=True)
     return 0

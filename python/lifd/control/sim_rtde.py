@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar
 
 from lifd.control import rtde_wire as w
+from lifd.control import sim_timing
 from lifd.control.rtde_wire import PackageType as T
 from lifd.control.sim_state import OUTPUT_GETTERS, Getter, Snapshot
 
@@ -92,6 +93,7 @@ class RtdeSession:
         self._outputs_due = 0
         self._held: list[bytes] = []
         self._inputs_seen = 0
+        self.timing = sim_timing.recorder(sid)  # None unless timing is enabled
         self.thread = threading.Thread(target=self._serve, name=f"lifd-sim-rtde-{sid}", daemon=True)
 
     # -- sending --
@@ -134,6 +136,8 @@ class RtdeSession:
                 return False
             if n < len(data):
                 self._pending = data[n:]
+            if self.timing is not None:
+                self.timing.output_sent(time.monotonic())
             return True
         except OSError:
             return False
@@ -297,6 +301,8 @@ class RtdeSession:
         if recipe is None:
             raise w.RtdeWireError(f"no input recipe {payload[0]} in this session")
         values = recipe.unpack(payload)
+        if self.timing is not None:
+            self.timing.input_arrived(time.monotonic(), recipe.names, values)
         self._inputs_seen += 1
         every = self.server.faults.drop_input_every
         if every and self._inputs_seen % every == 0:
