@@ -176,3 +176,15 @@ def test_video_round_trip_keeps_the_picture(tmp_path):
     assert back[2, 24, 10, 0] > 200
     assert back[2, 24, 10, 2] < 60
     assert back[2, 24, 50].max() < 60
+
+
+def test_a_failing_policy_stops_the_run_but_keeps_what_was_recorded(tmp_path):
+    record = RecordOptions(store=str(tmp_path / "rollouts"), suite="fake")
+    methods = {"good": StandInFactory(), "bad": StandInFactory(nan_at=2)}
+    with pytest.raises(NonFiniteError, match="bad on A_s0_r0 step 2"):
+        evaluate(
+            methods, ["A"], env=FakeEnvSpec(), seeds=1, rollouts=3, record=record, progress=False
+        )
+    reader = DemoReader(tmp_path / "rollouts")
+    assert len(reader) == 3
+    assert {reader.store.meta(i)["method"] for i in range(3)} == {"good"}

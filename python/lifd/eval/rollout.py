@@ -171,18 +171,18 @@ def _perturbed_image(
 
 
 def _check_action(
-    action: object, env: EvalEnv, step: int, key: EpisodeKey
+    action: object, env: EvalEnv, step: int, key: EpisodeKey, method: str
 ) -> npt.NDArray[np.float32]:
     a = np.asarray(action, dtype=np.float32)
     if a.shape != env.action_low.shape:
         raise ShapeError(
-            f"{key.name} step {step}: the policy returned an action of shape {a.shape}, "
-            f"expected {env.action_low.shape}"
+            f"{method} on {key.name} step {step}: the policy returned an action of shape "
+            f"{a.shape}, expected {env.action_low.shape}"
         )
     if not np.isfinite(a).all():
         raise NonFiniteError(
-            f"{key.name} step {step}: the policy returned a non-finite action {a.tolist()}; "
-            "the episode was stopped before it reached the robot"
+            f"{method} on {key.name} step {step}: the policy returned a non-finite action "
+            f"{a.tolist()}; the episode was stopped before it reached the robot"
         )
     return a
 
@@ -246,7 +246,7 @@ def run_rollout(
             "instruction": instruction,
         }
         t0 = time.perf_counter()
-        action = _check_action(policy.act(seen), env, step, key)
+        action = _check_action(policy.act(seen), env, step, key, method)
         times.append(time.perf_counter() - t0)
         if teacher is not None:
             tokens = scene_tokens(policy)
