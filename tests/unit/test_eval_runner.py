@@ -188,3 +188,21 @@ def test_a_failing_policy_stops_the_run_but_keeps_what_was_recorded(tmp_path):
     reader = DemoReader(tmp_path / "rollouts")
     assert len(reader) == 3
     assert {reader.store.meta(i)["method"] for i in range(3)} == {"good"}
+
+
+def test_sci_average_is_task_balanced_within_each_seed():
+    from lifd.eval.rollout import RolloutResult
+
+    def result(task, seed, i, value):
+        return RolloutResult(
+            key(task, seed, i), "m", Perturbation(), True, 20, 3, np.zeros(20), sci=value
+        )
+
+    # seed 0: A has 0.1, 0.3 (mean 0.2), B has 0.6 -> 0.4; seed 1: A 0.2, B 0.4 -> 0.3
+    rs = [result("A", 0, 0, 0.1), result("A", 0, 1, 0.3), result("B", 0, 0, 0.6)]
+    rs += [result("A", 1, 0, 0.2), result("B", 1, 0, 0.4)]
+    g = summarize(rs)["groups"][0]
+    assert g["average"]["sci"]["per_seed"] == {"0": pytest.approx(0.4), "1": pytest.approx(0.3)}
+    assert g["average"]["sci"]["mean"] == pytest.approx(0.35)
+    assert g["average"]["sci"]["se"] == pytest.approx(0.05)
+    assert g["tasks"]["A"]["sci"]["mean"] == pytest.approx(0.2)

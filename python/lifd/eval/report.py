@@ -26,23 +26,21 @@ __all__ = ["markdown_table", "summarize", "summary_markdown", "write_report"]
 
 
 def _sci_average(rollouts: Sequence[RolloutResult]) -> MeanSE | None:
-    scored = [r for r in rollouts if r.sci is not None]
+    scored = [(r.key.seed_index, r.key.task, float(r.sci)) for r in rollouts if r.sci is not None]
     if not scored:
         return None
-    per_seed: dict[int, float] = {}
-    for s in sorted({r.key.seed_index for r in scored}):
-        mine = [r for r in scored if r.key.seed_index == s]
-        per_seed[s] = sci.task_mean(
-            [float(r.sci) for r in mine if r.sci is not None], [r.key.task for r in mine]
-        ).overall
-    if len(per_seed) >= 2:
+    seeds = sorted({s for s, _, _ in scored})
+    if len(seeds) >= 2:
+        per_seed = {}
+        for seed in seeds:
+            mine = [(t, v) for s, t, v in scored if s == seed]
+            per_seed[seed] = sci.task_mean([v for _, v in mine], [t for t, _ in mine]).overall
         mean, se = mean_se(list(per_seed.values()))
         return MeanSE(mean=mean, se=se, n=len(scored), per_seed=per_seed)
-    tasks: dict[str, MeanSE] = {}
-    for task in dict.fromkeys(r.key.task for r in scored):
-        tasks[task] = task_stat(
-            [(r.key.seed_index, float(r.sci or 0.0)) for r in scored if r.key.task == task]
-        )
+    tasks = {
+        task: task_stat([(s, v) for s, t, v in scored if t == task])
+        for task in dict.fromkeys(t for _, t, _ in scored)
+    }
     return suite_average(tasks)
 
 
