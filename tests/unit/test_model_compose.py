@@ -208,6 +208,22 @@ def test_save_load_round_trip_gives_identical_outputs(tmp_path: Path) -> None:
     assert torch.equal(action_a, action_b)
 
 
+def test_an_ablated_model_round_trips_with_its_switches(tmp_path: Path) -> None:
+    cfg = apply_overrides(preset("tiny"), ["ablation.film_only=true", "ablation.no_slots=true"])
+    torch.manual_seed(0)
+    model = LifdModel(cfg)
+    folder = model.save(tmp_path / "ablated")
+    record = json.loads((folder / CHECKPOINT_RECORD).read_text())
+    assert record["ablation"]["film_only"] is True
+    assert record["ablation"]["no_slots"] is True
+    assert record["ablation"]["no_cfg"] is False
+    loaded = LifdModel.load(folder)
+    assert loaded.config.ablation == cfg.ablation
+    assert loaded.imagine.dit is None
+    state = loaded.state_dict()
+    assert all(torch.equal(v, state[k]) for k, v in model.state_dict().items())
+
+
 def test_loading_another_preset_or_version_raises(tmp_path: Path) -> None:
     _, folder = saved_model(tmp_path)
     with pytest.raises(CheckpointError, match="preset 'tiny', not the expected 'base'"):
