@@ -299,10 +299,13 @@ def test_spaces_and_a_step():
     np.testing.assert_allclose(env.action_space.low, ACTION_LOW.astype(np.float32))
     np.testing.assert_allclose(env.action_space.high, ACTION_HIGH.astype(np.float32))
     assert set(env.observation_space.spaces) == {"q", "gripper", "tcp_pose", "instruction"}
+    assert (env.action_space.low[6], env.action_space.high[6]) == (0.0, 1.0)  # opening in [0, 1]
     obs, info = env.reset(seed=0)
     assert env.observation_space.contains(obs)
+    assert obs["gripper"][0] > 0.95  # episodes start with the gripper open
     assert obs["instruction"] == "stack the green block on the red block"
-    target = np.r_[obs["tcp_pose"], 0.04].astype(np.float64)
+    # The gripper opening is normalised (DESIGN.md section 8): 0.04 m of the 0.085 m stroke.
+    target = np.r_[obs["tcp_pose"], 0.04 / ur5e.GRIPPER_MAX_WIDTH].astype(np.float64)
     target[:3] += [0.03, 0.02, -0.05]
     for k in range(3):
         obs, reward, terminated, truncated, info = env.step(target)
@@ -315,7 +318,7 @@ def test_spaces_and_a_step():
     # 0.3 s after the command the TCP is on the target and the jaws have nearly closed to 4 cm
     # (the jaw opening settles with a 0.1 s time constant).
     np.testing.assert_allclose(obs["tcp_pose"][:3], target[:3], atol=2e-3)
-    assert 0.04 <= obs["gripper"][0] < 0.045
+    assert 0.04 / ur5e.GRIPPER_MAX_WIDTH <= obs["gripper"][0] < 0.045 / ur5e.GRIPPER_MAX_WIDTH
     with pytest.raises(ResetNeeded):
         env.step(target)
     env.reset(seed=0)

@@ -2,20 +2,23 @@
 
 Action (``(7,)`` float32): ``[x, y, z, rx, ry, rz, w]``, the TCP pose target in the arm base
 frame as RTDE reports it (metres and a rotation vector; the TCP is the pinch point between the
-jaws) plus the jaw opening ``w`` in metres (0 shut, 0.085 open), the same form the control loop
-sends the real arm. Each step solves the pose for joint angles (`lifd.envs.ur5e.ik.DLSIK`, warm-
-started from the previous target, so the arm keeps its branch), limits the change of every
+jaws) plus the gripper opening ``w`` normalised to [0, 1] (0 shut, 1 fully open: a jaw width of
+``w * GRIPPER_MAX_WIDTH`` = ``w * 0.085`` m), the form of DESIGN.md section 8 that the control
+loop sends the real arm. Each step solves the pose for joint angles (`lifd.envs.ur5e.ik.DLSIK`,
+warm-started from the previous target, so the arm keeps its branch), limits the change of every
 joint to ``max_joint_speed / control_hz``, and tracks a straight joint-space ramp to it over the
 control period with computed torque at every physics step (0.5 ms); the gripper's position
-actuator gets ``w``. Actions outside the action space are clipped (``info["action_clipped"]``);
-NaN, inf, a wrong shape or a non-numeric action raise `lifd.errors` errors.
+actuator (whose control is the jaw width in metres) gets ``w * GRIPPER_MAX_WIDTH``. Actions
+outside the action space are clipped (``info["action_clipped"]``); NaN, inf, a wrong shape or a
+non-numeric action raise `lifd.errors` errors.
 
 Observation (a dict):
 
 - ``rgb``: ``(H, W, 3)`` uint8, the lateral policy camera ``front`` (D435i colour FoV) at
   ``image_size`` (absent when the config turns RGB off);
 - ``q``: ``(6,)`` joint angles [rad];
-- ``gripper``: ``(1,)`` jaw opening [m];
+- ``gripper``: ``(1,)`` measured gripper opening, normalised like the action (jaw width /
+  ``GRIPPER_MAX_WIDTH``, clipped to [0, 1]);
 - ``tcp_pose``: ``(6,)`` TCP pose in the base frame, ``(x, y, z, rx, ry, rz)``;
 - ``instruction``: the episode's instruction text.
 
@@ -84,8 +87,8 @@ MAX_STEPS: dict[Family, int] = {"OM": 300, "SA": 700, "HTR": 450, "LR": 300}
 
 ACTION_LOW = np.array([-0.95, -0.5, 0.015, -math.pi, -math.pi, -math.pi, 0.0])
 """(7,) lower action bounds: base-frame position [m] (the TCP may not go lower than 1.5 cm above
-the table, where the fingertips touch it), rotation vector, jaw opening [m]."""
-ACTION_HIGH = np.array([-0.15, 0.5, 0.6, math.pi, math.pi, math.pi, GRIPPER_MAX_WIDTH])
+the table, where the fingertips touch it), rotation vector, gripper opening in [0, 1]."""
+ACTION_HIGH = np.array([-0.15, 0.5, 0.6, math.pi, math.pi, math.pi, 1.0])
 """(7,) upper action bounds."""
 
 _INSTRUCTION_MAX = 160
@@ -194,7 +197,7 @@ class UR5eTabletopEnv(gym.Env[Obs, npt.NDArray[np.float32]]):
             obs_spaces["rgb"] = spaces.Box(0, 255, (height, width, 3), np.uint8)
         lim = (JOINT_LIMITS + 0.1).astype(np.float32)
         obs_spaces["q"] = spaces.Box(-lim, lim, (6,), np.float32)
-        obs_spaces["gripper"] = spaces.Box(-0.01, GRIPPER_MAX_WIDTH + 0.01, (1,), np.float32)
+        obs_spaces["gripper"] = spaces.Box(0.0, 1.0, (1,), np.float32)
         pose_hi = np.array([2.0, 2.0, 2.0, 3.2, 3.2, 3.2], dtype=np.float32)
         obs_spaces["tcp_pose"] = spaces.Box(-pose_hi, pose_hi, (6,), np.float32)
         obs_spaces["instruction"] = spaces.Text(
@@ -243,7 +246,7 @@ class UR5eTabletopEnv(gym.Env[Obs, npt.NDArray[np.float32]]):
         return self._observation(), info
 
     def step(self, action: npt.ArrayLike) -> tuple[Obs, SupportsFloat, bool, bool, dict[str, Any]]:
-        """Move toward a TCP pose target and jaw opening for one control period.
+        """Move toward a TCP pose target and gripper opening for one control period.
 
         Args:
             action: (7,) ``[x, y, z, rx, ry, rz, w]`` in the base frame (see the module doc).
@@ -267,7 +270,7 @@ class UR5eTabletopEnv(gym.Env[Obs, npt.NDArray[np.float32]]):
         delta = np.clip(res.q - self._q_target, -limit, limit)
         world = self.world
         m, d, h = world.model, world.data, world.handles
-        d.ctrl[h.gripper_actuator] = clipped[6]
+        d.ctrl[h.gripper_actuator] = clipped[6] * GRIPPER_MAX_WIDTH
         qd = delta / self.dt
         start = self._q_target
         n = self.n_substeps
@@ -361,11 +364,11 @@ class UR5eTabletopEnv(gym.Env[Obs, npt.NDArray[np.float32]]):
             a = np.asarray(action, dtype=np.float64)
         except (TypeError, ValueError) as exc:
             raise InvalidDtypeError(
-                f"the action must be 7 numbers [x, y, z, rx, ry, rz, jaw], got {action!r}"
+                f"the action must be 7 numbers [x, y, z, rx, ry, rz, gripper], got {action!r}"
             ) from exc
         if a.shape != (7,):
             raise ShapeError(
-                f"the action must have shape (7,) = [x, y, z, rx, ry, rz, jaw], got {a.shape}"
+                f"the action must have shape (7,) = [x, y, z, rx, ry, rz, gripper], got {a.shape}"
             )
         if not np.isfinite(a).all():
             raise NonFiniteError(f"the action must be finite, got {a.tolist()}")
@@ -391,7 +394,8 @@ class UR5eTabletopEnv(gym.Env[Obs, npt.NDArray[np.float32]]):
         if self.config.rgb:
             obs["rgb"] = self._render_policy()
         obs["q"] = np.asarray(d.qpos[h.qpos_adr], dtype=np.float32)
-        obs["gripper"] = np.array([d.qpos[h.finger_qpos_adr].sum()], dtype=np.float32)
+        width = float(d.qpos[h.finger_qpos_adr].sum())
+        obs["gripper"] = np.array([min(1.0, max(0.0, width / GRIPPER_MAX_WIDTH))], np.float32)
         obs["tcp_pose"] = self.tcp_pose().astype(np.float32)
         obs["instruction"] = self._instruction
         return obs

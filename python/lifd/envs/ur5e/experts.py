@@ -2,8 +2,10 @@
 
 Each expert reads the simulator's object poses and the episode's variation (never the camera)
 and emits the environment's own actions, TCP pose targets with the tool pointing straight down
-plus a jaw opening. Motions are straight lines at a set speed, planned one control step at a
-time from the previous command, so the arm follows smooth ramps:
+plus a gripper opening in [0, 1]. Internally the plans think in jaw widths [m] (the ``width``
+arguments below); `ScriptedExpert.act` normalises them by `GRIPPER_MAX_WIDTH`. Motions are
+straight lines at a set speed, planned one control step at a time from the previous command, so
+the arm follows smooth ramps:
 
 - ``goto``: rise to the transit height (16 cm above the table) if lower, travel there while
   turning the jaws to the wanted yaw, then descend, fast to 6 cm above the goal and slowly after;
@@ -152,7 +154,8 @@ class ScriptedExpert:
             obs: the environment's observation (unused: the expert reads privileged state).
 
         Returns:
-            (7,) float32 ``[x, y, z, rx, ry, rz, jaw]``; after the plan ends, the last action.
+            (7,) float32 ``[x, y, z, rx, ry, rz, w]`` with the gripper opening ``w`` in [0, 1];
+            after the plan ends, the last action.
         """
         del obs
         if self._plan is None:
@@ -178,7 +181,7 @@ class ScriptedExpert:
         pose[:3, 3] = self._pos
         out = np.empty(7, dtype=np.float32)
         out[:6] = matrix_to_ur_pose(pose)
-        out[6] = self._width
+        out[6] = self._width / GRIPPER_MAX_WIDTH
         return out
 
     def _base(self, name: str) -> tuple[FloatArray, float]:
