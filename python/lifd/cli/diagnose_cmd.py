@@ -35,8 +35,9 @@ def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action i
         "diagnose", help="SCI, occlusion, memory, ROI, ablation, latency", description=__doc__
     )
     parser.add_argument("kind", choices=KINDS, help="which diagnostic")
-    add_run_arguments(parser, default_policy="expert")
-    parser.set_defaults(out="runs/diagnose", baselines="none")
+    add_run_arguments(
+        parser, default_policy="expert", default_baselines="none", default_out="runs/diagnose"
+    )
     parser.add_argument("--levels", default="0,10,20,30,40,50,60", help="occlusion levels in %%")
     parser.add_argument("--zero-steps", default="10,20,40", help="memory: steps to zero at")
     parser.add_argument("--control", default=None, help="ablation: the control's label (first)")

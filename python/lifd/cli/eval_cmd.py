@@ -40,7 +40,13 @@ def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action i
     parser.set_defaults(run=run)
 
 
-def add_run_arguments(parser: argparse.ArgumentParser, *, default_policy: str) -> None:
+def add_run_arguments(
+    parser: argparse.ArgumentParser,
+    *,
+    default_policy: str,
+    default_baselines: str = "hold,random",
+    default_out: str = "runs/eval",
+) -> None:
     """The options shared by ``lifd eval`` and ``lifd diagnose``."""
     parser.add_argument(
         "--policy",
@@ -50,15 +56,16 @@ def add_run_arguments(parser: argparse.ArgumentParser, *, default_policy: str) -
     )
     parser.add_argument(
         "--baselines",
-        default="hold,random",
-        help="trivially bad baselines run beside them ('none' for none; default hold,random)",
+        default=default_baselines,
+        help=f"trivially bad baselines run beside them ('none' for none; default "
+        f"{default_baselines})",
     )
     parser.add_argument("--suite", default="ur5e", help="the suite (default ur5e)")
     parser.add_argument("--tasks", default=None, help="comma-separated tasks (default: all)")
     parser.add_argument("--seeds", type=int, default=3, help="base seeds S (default 3)")
     parser.add_argument("--rollouts", type=int, default=5, help="rollouts per task and seed (5)")
     parser.add_argument("--workers", type=int, default=1, help="rollout processes (default 1)")
-    parser.add_argument("--out", default="runs/eval", help="output folder (default runs/eval)")
+    parser.add_argument("--out", default=default_out, help=f"output folder (default {default_out})")
     parser.add_argument(
         "--resolution",
         default=None,
