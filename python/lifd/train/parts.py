@@ -19,16 +19,20 @@ from torch import Tensor, nn
 
 from lifd.config import LifdConfig
 from lifd.do.language import LanguageEncoder
+from lifd.do.policy import PolicyHead
 from lifd.errors import CheckpointError
+from lifd.focus.slots import SceneReadout
 from lifd.imagine.model import Imagine
 from lifd.look.encoder import LookEncoder
 from lifd.look.teacher import Teacher
 from lifd.train.cache import build_frames, build_targets, module_fingerprint
 from lifd.train.distributed import Dist
+from lifd.train.windows import Normalizer
 
 __all__ = [
     "Caches",
     "LanguageChoice",
+    "export_model",
     "frozen_encoder",
     "frozen_teacher",
     "load_module",
@@ -161,3 +165,41 @@ def prepare_caches(
         return caches
     where.barrier()
     return build()  # finds every folder rank 0 wrote
+
+
+def export_model(
+    config: LifdConfig,
+    out: Path,
+    *,
+    encoder: LookEncoder,
+    teacher: Teacher,
+    imagine: Imagine,
+    readout: SceneReadout,
+    head: PolicyHead,
+    norm: Normalizer,
+) -> Path:
+    """Write the trained parts as one :class:`lifd.model.LifdModel` folder (for evaluation).
+
+    Args:
+        config: the run's config.
+        out: the model folder (``model.safetensors``, ``config.yaml``, ``lifd_checkpoint.json``).
+        encoder: the frozen E the caches were computed with.
+        teacher: the teacher whose targets Imagine learnt.
+        imagine: the trained Imagine.
+        readout: the trained Focus readout.
+        head: the trained policy head.
+        norm: the action and proprioception statistics of the training episodes.
+
+    Returns:
+        The folder.
+    """
+    from lifd.model import LifdModel
+
+    model = LifdModel(config)
+    model.encoder.load_state_dict(encoder.state_dict(), strict=True)
+    model.teacher.load_state_dict(teacher.state_dict(), strict=True)
+    model.imagine.load_state_dict(imagine.state_dict(), strict=True)
+    model.readout.load_state_dict(readout.state_dict(), strict=True)
+    model.head.load_state_dict(head.state_dict(), strict=True)
+    model.set_normalization(**{k: v.cpu() for k, v in norm.as_dict().items()})
+    return model.save(out)

@@ -1,0 +1,318 @@
+"""Stage 4: slots and the Do policy on frozen perception and completion (``lifd train policy``).
+
+Shapes: B windows, T steps per window, M scene tokens, d width, P proprioception, A action,
+L language width.
+
+E, the teacher and Imagine are frozen, so the completed scene ``Ŝ_t`` of every frame is computed
+once: Imagine runs over each whole episode with its memory carried from the first step (as the
+deployed policy runs) and samples ``Ŝ_t`` with a small number J of Euler steps from a fixed seed
+(cached, :func:`lifd.train.cache.build_scenes`). Each optimiser step then reads B windows of T
+steps of ``Ŝ_t``, proprioception, ``e_L`` and actions, runs slot attention (or the no-slots
+readout) and the policy head, and minimises eq. 8 (L1 + ``lambda_tv`` smoothness) on normalised
+actions. Actions and proprioception are normalised per dimension with the training episodes'
+mean and standard deviation (:class:`~lifd.train.windows.Normalizer`), saved with the weights.
+
+Held-out episodes are scored before and after: the L1 term of eq. 8 in the actions' own units
+(the sum of absolute errors over the A components, mean over steps).
+
+Output folder: ``metrics.jsonl``, ``tb/``, ``ckpt-*/``, ``policy.safetensors`` (readout, head
+and normalisation), ``model/`` (the whole :class:`lifd.model.LifdModel`: E, teacher, Imagine,
+Focus, Do and the normalisation, for ``lifd eval``), ``config.yaml``, ``report.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from lifd.config import LifdConfig
+from lifd.config import save as save_config
+from lifd.do.policy import PolicyHead, make_policy_head, policy_loss
+from lifd.focus.slots import SceneReadout, make_readout
+from lifd.train.cache import build_scenes, module_fingerprint
+from lifd.train.checkpoint import save_tensors_atomic
+from lifd.train.distributed import Dist, init_from_env
+from lifd.train.loop import train_loop
+from lifd.train.parts import (
+    LanguageChoice,
+    export_model,
+    fresh_imagine,
+    frozen_encoder,
+    frozen_teacher,
+    load_module,
+    prepare_caches,
+)
+from lifd.train.windows import Normalizer, TrainData, WindowBatch
+
+__all__ = ["PolicyObjective", "PolicyRun", "evaluate_policy", "fresh_policy", "train_policy"]
+
+
+@dataclass
+class PolicyRun:
+    """What a stage-4 run did (held-out L1 before and after, steps, wall time)."""
+
+    out_dir: Path
+    steps: int
+    before: dict[str, float]
+    after: dict[str, float]
+    seconds: float
+    samples_per_s: float
+    resumed_from: int | None = None
+
+
+class PolicyParts(nn.Module):
+    """Focus readout, Do head and the normalisation buffers: what stage 4 trains and saves.
+
+    Attributes:
+        readout: slot attention (or the no-slots global readout).
+        head: the policy MLP.
+        action_mean, action_std: (A,) buffers.
+        proprio_mean, proprio_std: (P,) buffers.
+    """
+
+    action_mean: Tensor
+    action_std: Tensor
+    proprio_mean: Tensor
+    proprio_std: Tensor
+
+    def __init__(self, readout: SceneReadout, head: PolicyHead, norm: Normalizer) -> None:
+        super().__init__()
+        self.readout = readout
+        self.head = head
+        for name, value in norm.as_dict().items():
+            self.register_buffer(name, value.clone())
+
+    @property
+    def normalizer(self) -> Normalizer:
+        """The normalisation held in the buffers."""
+        return Normalizer(self.action_mean, self.action_std, self.proprio_mean, self.proprio_std)
+
+    def predict(
+        self,
+        scene: Tensor,
+        proprio: Tensor,
+        language: Tensor,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """Normalised actions of windows.
+
+        Args:
+            scene: (B, T, M, d) ``Ŝ_t``.
+            proprio: (B, T, P) raw proprioception.
+            language: (B, T, L) ``e_L``.
+            generator: slot-init noise in training mode.
+
+        Returns:
+            (B, T, A) normalised predicted actions.
+        """
+        b, t = scene.shape[:2]
+        focus = self.readout(scene.flatten(0, 1), generator=generator)
+        features = focus.features.reshape(b, t, -1)
+        out: Tensor = self.head(features, self.normalizer.proprio(proprio), language)
+        return out
+
+
+def fresh_policy(config: LifdConfig, norm: Normalizer) -> PolicyParts:
+    """Readout and head initialised from ``train.seed`` with the given normalisation."""
+    torch.manual_seed(config.train.seed + 3)
+    return PolicyParts(make_readout(config), make_policy_head(config), norm)
+
+
+class PolicyObjective(nn.Module):
+    """Eq. 8 on normalised actions over windows of cached scenes (a module, for DDP)."""
+
+    def __init__(self, parts: PolicyParts, lambda_tv: float) -> None:
+        super().__init__()
+        self.parts = parts
+        self.lambda_tv = lambda_tv
+
+    def forward(
+        self, batch: WindowBatch, generator: torch.Generator
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """``(total, {"l1", "smooth"})`` of one batch of windows."""
+        assert batch.scene is not None
+        pred = self.parts.predict(batch.scene, batch.proprio, batch.language, generator)
+        target = self.parts.normalizer.action(batch.action)
+        loss = policy_loss(pred, target, lambda_tv=self.lambda_tv, valid=batch.valid)
+        return loss.total, {"l1": loss.l1, "smooth": loss.smoothness}
+
+
+@torch.no_grad()
+def evaluate_policy(
+    parts: PolicyParts, data: TrainData, episodes: np.ndarray[Any, np.dtype[np.int64]]
+) -> dict[str, float]:
+    """Held-out eq. 8 L1 in raw action units (eval mode; the previous mode is restored).
+
+    Returns:
+        ``l1``: mean over valid steps of ``||Â_t - A*_t||_1``; ``l1_normalized``: the same on
+        normalised actions; ``steps``: how many steps were scored.
+    """
+    was = parts.training
+    parts.eval()
+    device = parts.action_mean.device
+    batch = data.episodes_whole(episodes).to(device)
+    assert batch.scene is not None
+    pred = parts.predict(batch.scene, batch.proprio, batch.language)
+    parts.train(was)
+    raw = policy_loss(
+        parts.normalizer.unaction(pred), batch.action, lambda_tv=0.0, valid=batch.valid
+    )
+    norm = policy_loss(
+        pred, parts.normalizer.action(batch.action), lambda_tv=0.0, valid=batch.valid
+    )
+    return {
+        "l1": float(raw.l1),
+        "l1_normalized": float(norm.l1),
+        "steps": float(batch.valid.sum()),
+    }
+
+
+def train_policy(
+    config: LifdConfig,
+    store: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    *,
+    encoder_path: str | os.PathLike[str] | None = None,
+    teacher_path: str | os.PathLike[str] | None = None,
+    imagine_path: str | os.PathLike[str] | None = None,
+    cache_dir: str | os.PathLike[str] | None = None,
+    steps: int | None = None,
+    batch_size: int | None = None,
+    window: int | None = None,
+    scene_steps: int = 4,
+    held_out: float = 0.2,
+    language: LanguageChoice = "minilm",
+    resume: bool = True,
+    checkpoint_every: int = 50,
+    progress: bool = True,
+    where: Dist | None = None,
+    stop_after: int | None = None,
+) -> PolicyRun:
+    """Train slots and policy on scenes from the frozen Imagine; write the run folder.
+
+    Args:
+        config: the whole config (``focus``, ``policy``, ``ablation.no_slots``, ``train``).
+        store: the demo store.
+        out_dir: run folder (resumed when ``resume``).
+        encoder_path: stage-1 ``encoder.safetensors`` (None: unadapted E).
+        teacher_path: stage-2 ``teacher.safetensors`` (only part of the cache key here).
+        imagine_path: stage-3 ``imagine.safetensors`` (None: an untrained Imagine).
+        cache_dir: feature caches (default ``<out_dir>/cache``).
+        steps: optimiser steps (default ``train.steps``).
+        batch_size: windows per step and rank (default ``train.batch_size``).
+        window: T (default ``train.window``).
+        scene_steps: J of the cached ``Ŝ_t`` (small: the scenes are computed once).
+        held_out: fraction of episodes held out.
+        language: sentence encoder for ``e_L``.
+        resume: continue from the newest checkpoint.
+        checkpoint_every: steps between checkpoints.
+        progress: progress bars.
+        where: the process group (default :func:`init_from_env`).
+        stop_after: stop after this many steps (for tests of resume).
+
+    Returns:
+        A :class:`PolicyRun`.
+    """
+    started = time.perf_counter()
+    where = init_from_env() if where is None else where
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    steps = config.train.steps if steps is None else steps
+    batch_size = config.train.batch_size if batch_size is None else batch_size
+    window = config.train.window if window is None else window
+    encoder = frozen_encoder(config, encoder_path).to(where.device)
+    teacher = frozen_teacher(config, teacher_path).to(where.device)
+    caches = prepare_caches(
+        config,
+        store,
+        Path(cache_dir) if cache_dir is not None else out / "cache",
+        encoder,
+        teacher,
+        language=language,
+        where=where,
+        progress=progress and where.is_main,
+    )
+    imagine = fresh_imagine(config)
+    if imagine_path is not None:
+        load_module(imagine, imagine_path, "Imagine")
+    imagine.requires_grad_(False)
+    imagine.to(where.device).eval()
+    key = module_fingerprint(imagine)
+
+    def scenes() -> Path:
+        return build_scenes(
+            caches.frames,
+            imagine,
+            key,
+            steps=scene_steps,
+            seed=config.train.seed,
+            progress=progress and where.is_main,
+        )
+
+    if where.is_main:
+        scene_dir = scenes()
+        where.barrier()
+    else:
+        where.barrier()
+        scene_dir = scenes()
+    data = TrainData(
+        caches.frames, caches.targets, scene_dir, held_out=held_out, seed=config.train.seed
+    )
+    parts = fresh_policy(config, data.normalizer()).to(where.device).train()
+    held = data.held_out_episodes if len(data.held_out_episodes) else data.train_episodes
+    before = evaluate_policy(parts, data, held)
+    result = train_loop(
+        config=config,
+        objective=PolicyObjective(parts, config.policy.lambda_tv),
+        trained=parts,
+        params=[p for p in parts.parameters() if p.requires_grad],
+        batches=lambda s: data.sample(batch_size, window, s, where.rank).to(where.device),
+        batch_size=batch_size,
+        steps=steps,
+        out=out,
+        where=where,
+        desc="policy",
+        state={"before": before},
+        resume=resume,
+        checkpoint_every=checkpoint_every,
+        progress=progress,
+        stop_after=stop_after,
+    )
+    before = result.state.get("before", before)
+    after = evaluate_policy(parts, data, held)
+    seconds = time.perf_counter() - started
+    rate = result.samples / max(result.seconds, 1e-9)
+    if where.is_main:
+        save_tensors_atomic(parts.state_dict(), out / "policy.safetensors")
+        export_model(
+            config,
+            out / "model",
+            encoder=encoder,
+            teacher=teacher,
+            imagine=imagine,
+            readout=parts.readout,
+            head=parts.head,
+            norm=parts.normalizer,
+        )
+        save_config(config, out / "config.yaml")
+        report: dict[str, Any] = {
+            "steps": steps,
+            "resumed_from": result.resumed_from,
+            "device": str(where.device),
+            "world_size": where.world,
+            "scene_steps": scene_steps,
+            "before": before,
+            "after": after,
+            "samples_per_s": rate,
+            "seconds": seconds,
+        }
+        (out / "report.json").write_text(json.dumps(report, indent=1))
+    return PolicyRun(out, steps, before, after, seconds, rate, result.resumed_from)

@@ -1,0 +1,100 @@
+"""Stage 4 training: slots + Do on cached scenes of the frozen Imagine, normalisation, resume."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from lifd.config import apply_overrides, preset
+from lifd.model import LifdModel
+from lifd.train.fixture import SMALL_OVERRIDES, synthetic_demo_store
+from lifd.train.policy import PolicyObjective, fresh_policy, train_policy
+from lifd.train.windows import Normalizer
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One intra-op thread: on the shared 2-core machine more threads only contend."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return apply_overrides(preset("tiny"), list(SMALL_OVERRIDES))
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    return synthetic_demo_store(tmp_path_factory.mktemp("policy") / "demos", episodes=4, steps=6)
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("policy-cache")
+
+
+def _norm(cfg):
+    a, p = cfg.policy.action_dim, cfg.policy.proprio_dim
+    return Normalizer(torch.full((a,), 2.0), torch.full((a,), 4.0), torch.ones(p), torch.ones(p))
+
+
+def test_objective_trains_readout_and_head_on_normalised_actions(cfg):
+    parts = fresh_policy(cfg, _norm(cfg))
+    b, t, m, d = 2, 3, cfg.teacher.num_queries, cfg.d
+    from lifd.train.windows import WindowBatch
+
+    zeros = torch.zeros(b, t, dtype=torch.bool)
+    batch = WindowBatch(
+        lst=torch.zeros(b, t, cfg.num_tokens, d),
+        proprio=torch.randn(b, t, cfg.policy.proprio_dim),
+        action=torch.full((b, t, cfg.policy.action_dim), 2.0),  # the mean: 0 once normalised
+        language=torch.randn(b, t, cfg.policy.language_dim),
+        valid=~zeros,
+        episode_start=zeros,
+        episode=torch.zeros(b, dtype=torch.long),
+        start=torch.zeros(b, dtype=torch.long),
+        view_row=torch.full((b, t), -1),
+        scene=torch.randn(b, t, m, d),
+    )
+    objective = PolicyObjective(parts, lambda_tv=0.0)
+    loss, scalars = objective(batch, torch.Generator().manual_seed(0))
+    torch.autograd.backward(loss)
+    pred = parts.predict(batch.scene, batch.proprio, batch.language, torch.Generator())
+    assert pred.shape == (b, t, cfg.policy.action_dim)
+    expect = pred.detach().abs().sum(-1).mean()  # the target is 0 in normalised units
+    assert torch.isclose(scalars["l1"].detach(), expect, rtol=0.2)
+    assert all(p.grad is not None for p in parts.head.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in parts.readout.parameters())
+
+
+def test_run_lowers_validation_l1_exports_a_model_and_resumes(tmp_path, cfg, store, cache):
+    kw = {
+        "cache_dir": cache,
+        "steps": 30,
+        "batch_size": 4,
+        "window": 3,
+        "language": "hashed",
+        "checkpoint_every": 10,
+        "progress": False,
+    }
+    run = train_policy(cfg, store, tmp_path / "a", **kw)
+    assert run.after["l1"] < run.before["l1"]
+    report = json.loads((tmp_path / "a" / "report.json").read_text())
+    assert report["before"]["l1"] == run.before["l1"]
+    model = LifdModel.load(tmp_path / "a" / "model")
+    state = load_file(tmp_path / "a" / "policy.safetensors")
+    assert torch.equal(model.action_std, state["action_std"])
+    assert torch.equal(model.head.mlp[0].weight, state["head.mlp.0.weight"])
+    assert not torch.equal(model.action_std, torch.ones_like(model.action_std))
+    broken = train_policy(cfg, store, tmp_path / "b", stop_after=7, **kw)
+    assert broken.resumed_from is None
+    again = train_policy(cfg, store, tmp_path / "b", **kw)
+    assert again.resumed_from == 7
+    other = load_file(tmp_path / "b" / "policy.safetensors")
+    assert all(torch.equal(state[k], other[k]) for k in state)
