@@ -52,6 +52,9 @@ def test_unreliable_experts_are_flagged_and_excluded():
     kept = mw_tasks.reliable_tasks()
     assert len(kept) == 50 - len(flagged)
     assert not set(kept) & set(flagged)
+    borderline = mw_tasks.BORDERLINE_EXPERTS
+    assert set(borderline) <= set(kept)
+    assert all(rate >= mw_tasks.RELIABLE_EXPERT_RATE for rate in borderline.values())
 
 
 @needs_metaworld
