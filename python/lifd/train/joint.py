@@ -1,0 +1,386 @@
+"""The Joint schedule: aggregation, RF + memory, slots and policy at once (``lifd train joint``).
+
+Shapes: B windows, T steps per window, S view sets for distillation, V views, N LST tokens, M
+scene tokens, d width, A action.
+
+E stays frozen (its LST come from the frames and views caches); the teacher A_phi, Imagine, the
+Focus readout and the Do head are optimised together under the sum of their objectives::
+
+    L = L_distill (eq. 2, curriculum eq. 13) + L_RF (eq. 6 toward S*_t) + L_policy (eq. 8)
+
+Our readings, where the paper leaves the coupling open:
+
+- ``S*_t`` comes from the teacher's EMA target *as it is at that step* (no gradient), so the
+  targets move with the teacher as in BYOL; the EMA follows the scheduled beta after each step.
+- The distillation term sees S view sets drawn from training episodes independently of the
+  windows (S = B), with subsets of the scheduled curriculum size k.
+- The policy reads a one-step completion ``Ŝ_t = X_0 + v_theta(X_0, 0, C_t(0))`` (one Euler
+  step of the conditional field from noise, J = 1), which keeps the policy's gradient flowing
+  into the flow and the memory; the deployed policy still integrates J steps. Under
+  ``film_only`` the readout is the scene (also with gradient).
+
+Held-out scores at the end: the teacher's agreement and collapse metrics, Imagine's SCI against
+the trained teacher's targets and the policy's L1 on scenes sampled with J = ``scene_steps``.
+
+Output folder: ``metrics.jsonl``, ``tb/``, ``ckpt-*/``, ``teacher.safetensors``,
+``imagine.safetensors``, ``policy.safetensors``, ``model/`` (a :class:`lifd.model.LifdModel`
+folder), ``config.yaml``, ``report.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from lifd.config import LifdConfig
+from lifd.config import save as save_config
+from lifd.do.policy import policy_loss
+from lifd.errors import InvalidInputError
+from lifd.imagine.flow import FILM_ONLY_U
+from lifd.imagine.model import Imagine, ImagineContext
+from lifd.look.teacher import Teacher, curriculum_level, ema_beta, sample_subsets
+from lifd.train.cache import build_scenes, build_targets, module_fingerprint
+from lifd.train.checkpoint import save_tensors_atomic
+from lifd.train.distributed import Dist, init_from_env
+from lifd.train.imagine import evaluate_imagine
+from lifd.train.loop import train_loop
+from lifd.train.parts import (
+    LanguageChoice,
+    export_model,
+    fresh_imagine,
+    frozen_encoder,
+    prepare_caches,
+)
+from lifd.train.policy import PolicyParts, evaluate_policy, fresh_policy
+from lifd.train.teacher import evaluate_teacher
+from lifd.train.windows import TrainData, WindowBatch
+
+__all__ = ["JointBatch", "JointObjective", "JointParts", "JointRun", "train_joint"]
+
+
+@dataclass
+class JointRun:
+    """What a joint run did (held-out metrics before and after, steps, wall time)."""
+
+    out_dir: Path
+    steps: int
+    before: dict[str, float]
+    after: dict[str, float]
+    seconds: float
+    samples_per_s: float
+    resumed_from: int | None = None
+
+
+@dataclass(frozen=True)
+class JointBatch:
+    """One joint step's inputs.
+
+    Attributes:
+        windows: B windows of T steps (frames only).
+        target_views: (n, V, N, d) the view LST of the windows' n training-view steps.
+        target_mask: (B, T) bool, the steps ``target_views`` belong to (row-major order).
+        distill_views: (S, V, N, d) view sets for the distillation term.
+        subset_a: view indices of C_A (anchor first).
+        subset_b: view indices of C_B.
+    """
+
+    windows: WindowBatch
+    target_views: Tensor
+    target_mask: Tensor
+    distill_views: Tensor
+    subset_a: list[int]
+    subset_b: list[int]
+
+
+class JointParts(nn.Module):
+    """Everything the joint schedule trains: teacher, Imagine, readout and head."""
+
+    def __init__(self, teacher: Teacher, imagine: Imagine, policy: PolicyParts) -> None:
+        super().__init__()
+        self.teacher = teacher
+        self.imagine = imagine
+        self.policy = policy
+
+
+class JointObjective(nn.Module):
+    """The summed objective (a module, for DDP)."""
+
+    def __init__(self, parts: JointParts, lambda_tv: float) -> None:
+        super().__init__()
+        self.parts = parts
+        self.lambda_tv = lambda_tv
+
+    def forward(
+        self, batch: JointBatch, generator: torch.Generator
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """``(total, {"distill", "rf", "l1", "smooth"})`` of one step."""
+        teacher, imagine, policy = self.parts.teacher, self.parts.imagine, self.parts.policy
+        win = batch.windows
+        distill = teacher.distillation_loss(batch.distill_views, batch.subset_a, batch.subset_b)
+        b, t = win.lst.shape[:2]
+        m, d = imagine.num_scene_tokens, imagine.dim
+        target = win.lst.new_zeros(b, t, m, d)
+        if batch.target_views.shape[0]:
+            target[batch.target_mask] = teacher.targets(batch.target_views).to(target.dtype)
+        memory: Tensor | None = None
+        rf: Tensor = win.lst.new_zeros(())
+        count = 0
+        scenes = []
+        for i in range(t):
+            memory, ctx = imagine.step(win.lst[:, i], memory)
+            sel = batch.target_mask[:, i]
+            n = int(sel.sum())
+            if n:
+                part = imagine.loss(
+                    ctx.lst[sel], ctx.readout[sel], target[sel, i], generator=generator
+                )
+                rf = rf + part * n
+                count += n
+            scenes.append(_one_step_scene(imagine, ctx, generator))
+        rf = rf / max(count, 1)
+        pred = policy.predict(torch.stack(scenes, dim=1), win.proprio, win.language, generator)
+        act = policy_loss(
+            pred, policy.normalizer.action(win.action), lambda_tv=self.lambda_tv, valid=win.valid
+        )
+        total = distill + rf + act.total
+        return total, {"distill": distill, "rf": rf, "l1": act.l1, "smooth": act.smoothness}
+
+
+def _one_step_scene(imagine: Imagine, ctx: ImagineContext, generator: torch.Generator) -> Tensor:
+    """``X_0 + v(X_0, 0, C_t(0))`` (one conditional Euler step), or the FiLM-only readout."""
+    b = ctx.lst.shape[0]
+    if imagine.film_only:
+        assert imagine.readout is not None
+        u = torch.full((b,), FILM_ONLY_U, device=ctx.lst.device, dtype=ctx.lst.dtype)
+        temb = imagine.time(u)
+        out: Tensor = imagine.readout(temb[:1], imagine.fusion(ctx.lst, ctx.readout, u, temb))
+        return out
+    shape = (b, imagine.num_scene_tokens, imagine.dim)
+    x0 = torch.randn(shape, generator=generator, device=ctx.lst.device, dtype=ctx.lst.dtype)
+    u0 = torch.zeros(b, device=ctx.lst.device, dtype=ctx.lst.dtype)
+    scene: Tensor = x0 + imagine.velocity(x0, u0, ctx)
+    return scene
+
+
+class _Batches:
+    """Step -> :class:`JointBatch` (a function of the step and rank only, for exact resume)."""
+
+    def __init__(
+        self,
+        data: TrainData,
+        views: dict[int, Tensor],
+        batch: int,
+        window: int,
+        steps: int,
+        seed: int,
+        where: Dist,
+    ) -> None:
+        self.data, self.views, self.batch, self.window = data, views, batch, window
+        self.steps, self.seed, self.where = steps, seed, where
+        train = {int(e) for e in data.train_episodes}
+        self.pool = [(e, r) for e, rows in views.items() if e in train for r in range(len(rows))]
+        if not self.pool:
+            raise InvalidInputError("no training episode has a step with training views")
+        self.num_views = next(iter(views.values())).shape[1]
+
+    def __call__(self, step: int) -> JointBatch:
+        win = self.data.sample(self.batch, self.window, step, self.where.rank)
+        mask = win.view_row >= 0
+        idx = mask.nonzero().tolist()
+        rows = [self.views[int(win.episode[b])][int(win.view_row[b, t])] for b, t in idx]
+        first = next(iter(self.views.values()))
+        target_views = torch.stack(rows) if rows else first.new_zeros(0, *first.shape[1:])
+        rng = np.random.default_rng([self.seed, step, self.where.rank, 13])
+        picks = rng.integers(0, len(self.pool), self.batch)
+        distill = torch.stack([self.views[self.pool[i][0]][self.pool[i][1]] for i in picks])
+        gen = torch.Generator().manual_seed(int(rng.integers(0, 2**62)))
+        k = curriculum_level(step, self.steps, self.num_views)
+        a, b = sample_subsets(self.num_views, k, gen)
+        dev = self.where.device
+        return JointBatch(win.to(dev), target_views.to(dev), mask.to(dev), distill.to(dev), a, b)
+
+
+def _held_views(views: dict[int, Tensor], episodes: np.ndarray[Any, np.dtype[np.int64]]) -> Tensor:
+    rows = [views[int(e)] for e in episodes if int(e) in views]
+    if not rows:
+        raise InvalidInputError("no held-out episode has a step with training views")
+    return torch.cat(rows)
+
+
+def _evaluate(
+    config: LifdConfig,
+    parts: JointParts,
+    caches_frames: Path,
+    caches_views: Path,
+    views: dict[int, Tensor],
+    held: np.ndarray[Any, np.dtype[np.int64]],
+    scene_steps: int,
+) -> dict[str, float]:
+    teacher, imagine = parts.teacher, parts.imagine
+    device = next(parts.parameters()).device
+    metrics = {
+        f"teacher_{k}": v
+        for k, v in evaluate_teacher(teacher, _held_views(views, held).to(device)).items()
+    }
+
+    def targets(x: Tensor) -> Tensor:
+        out: Tensor = teacher.targets(x.to(device)).float().cpu()
+        return out
+
+    tdir = build_targets(caches_frames, caches_views, targets, module_fingerprint(teacher))
+    was = imagine.training
+    sdir = build_scenes(
+        caches_frames,
+        imagine,
+        module_fingerprint(imagine),
+        steps=scene_steps,
+        seed=config.train.seed,
+    )
+    imagine.train(was)
+    data = TrainData(caches_frames, tdir, sdir, held_out=0.0, seed=config.train.seed)
+    metrics.update({f"imagine_{k}": v for k, v in evaluate_imagine(imagine, data, held).items()})
+    metrics.update({f"policy_{k}": v for k, v in evaluate_policy(parts.policy, data, held).items()})
+    return metrics
+
+
+def train_joint(
+    config: LifdConfig,
+    store: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    *,
+    encoder_path: str | os.PathLike[str] | None = None,
+    cache_dir: str | os.PathLike[str] | None = None,
+    steps: int | None = None,
+    batch_size: int | None = None,
+    window: int | None = None,
+    scene_steps: int = 4,
+    held_out: float = 0.2,
+    language: LanguageChoice = "minilm",
+    resume: bool = True,
+    checkpoint_every: int = 50,
+    progress: bool = True,
+    where: Dist | None = None,
+    stop_after: int | None = None,
+    evaluate: bool = True,
+) -> JointRun:
+    """Train teacher, Imagine, slots and policy together on a demo store; write the run folder.
+
+    Args:
+        config: the whole config.
+        store: the demo store.
+        out_dir: run folder (resumed when ``resume``).
+        encoder_path: stage-1 ``encoder.safetensors`` (None: unadapted E); E stays frozen.
+        cache_dir: feature caches (default ``<out_dir>/cache``).
+        steps: optimiser steps (default ``train.steps``).
+        batch_size: windows (and distillation view sets) per step and rank.
+        window: T (default ``train.window``).
+        scene_steps: J of the scenes the held-out policy score reads.
+        held_out: fraction of episodes held out.
+        language: sentence encoder for ``e_L``.
+        resume: continue from the newest checkpoint.
+        checkpoint_every: steps between checkpoints.
+        progress: progress bars.
+        where: the process group (default :func:`init_from_env`).
+        stop_after: stop after this many steps (for tests of resume).
+        evaluate: score held-out episodes before and after.
+
+    Returns:
+        A :class:`JointRun`.
+    """
+    started = time.perf_counter()
+    where = init_from_env() if where is None else where
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    steps = config.train.steps if steps is None else steps
+    batch_size = config.train.batch_size if batch_size is None else batch_size
+    window = config.train.window if window is None else window
+    encoder = frozen_encoder(config, encoder_path).to(where.device)
+    caches = prepare_caches(
+        config,
+        store,
+        Path(cache_dir) if cache_dir is not None else out / "cache",
+        encoder,
+        None,
+        language=language,
+        where=where,
+        progress=progress and where.is_main,
+    )
+    data = TrainData(caches.frames, held_out=held_out, seed=config.train.seed)
+    views = data.view_lst(caches.views)
+    torch.manual_seed(config.train.seed + 1)
+    teacher = Teacher(config.teacher, config.d, half_blind=config.ablation.half_blind_teacher)
+    parts = JointParts(teacher, fresh_imagine(config), fresh_policy(config, data.normalizer()))
+    parts.to(where.device).train()
+    held = data.held_out_episodes if len(data.held_out_episodes) else data.train_episodes
+
+    def score() -> dict[str, float]:
+        if not (evaluate and where.is_main):
+            return {}
+        was = parts.training
+        metrics = _evaluate(config, parts, caches.frames, caches.views, views, held, scene_steps)
+        parts.train(was)
+        return metrics
+
+    before = score()
+    tc = config.teacher
+
+    def ema(done: int) -> None:
+        teacher.update_target(ema_beta(done - 1, steps, tc.ema_beta_start, tc.ema_beta_end))
+
+    result = train_loop(
+        config=config,
+        objective=JointObjective(parts, config.policy.lambda_tv),
+        trained=parts,
+        params=[p for p in parts.parameters() if p.requires_grad],
+        batches=_Batches(data, views, batch_size, window, steps, config.train.seed, where),
+        batch_size=batch_size,
+        steps=steps,
+        out=out,
+        where=where,
+        desc="joint",
+        state={"before": before},
+        resume=resume,
+        checkpoint_every=checkpoint_every,
+        progress=progress,
+        after_step=ema,
+        stop_after=stop_after,
+    )
+    before = result.state.get("before", before)
+    after = score()
+    seconds = time.perf_counter() - started
+    rate = result.samples / max(result.seconds, 1e-9)
+    if where.is_main:
+        save_tensors_atomic(teacher.state_dict(), out / "teacher.safetensors")
+        save_tensors_atomic(parts.imagine.state_dict(), out / "imagine.safetensors")
+        save_tensors_atomic(parts.policy.state_dict(), out / "policy.safetensors")
+        export_model(
+            config,
+            out / "model",
+            encoder=encoder,
+            teacher=teacher,
+            imagine=parts.imagine,
+            readout=parts.policy.readout,
+            head=parts.policy.head,
+            norm=parts.policy.normalizer,
+        )
+        save_config(config, out / "config.yaml")
+        report: dict[str, Any] = {
+            "steps": steps,
+            "resumed_from": result.resumed_from,
+            "device": str(where.device),
+            "world_size": where.world,
+            "before": before,
+            "after": after,
+            "samples_per_s": rate,
+            "seconds": seconds,
+        }
+        (out / "report.json").write_text(json.dumps(report, indent=1))
+    return JointRun(out, steps, before, after, seconds, rate, result.resumed_from)

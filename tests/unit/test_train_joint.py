@@ -1,0 +1,113 @@
+"""The Joint schedule: one summed objective over teacher, Imagine, slots and policy; EMA; resume."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from lifd.config import apply_overrides, preset
+from lifd.look.teacher import Teacher
+from lifd.model import LifdModel
+from lifd.train.distributed import Dist
+from lifd.train.fixture import SMALL_OVERRIDES, synthetic_demo_store
+from lifd.train.joint import JointObjective, JointParts, _Batches, train_joint
+from lifd.train.parts import fresh_imagine, frozen_encoder, prepare_caches
+from lifd.train.policy import fresh_policy
+from lifd.train.windows import TrainData
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One intra-op thread: on the shared 2-core machine more threads only contend."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return apply_overrides(preset("tiny"), list(SMALL_OVERRIDES))
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    return synthetic_demo_store(tmp_path_factory.mktemp("joint") / "demos", episodes=4, steps=6)
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("joint-cache")
+
+
+def test_one_step_reaches_every_trained_part_and_not_the_ema(cfg, store, cache):
+    caches = prepare_caches(
+        cfg,
+        store,
+        cache,
+        frozen_encoder(cfg, None),
+        None,
+        language="hashed",
+        where=Dist(),
+        progress=False,
+    )
+    data = TrainData(caches.frames, held_out=0.25, seed=0)
+    views = data.view_lst(caches.views)
+    parts = JointParts(
+        Teacher(cfg.teacher, cfg.d), fresh_imagine(cfg), fresh_policy(cfg, data.normalizer())
+    ).train()
+    batches = _Batches(data, views, batch=3, window=4, steps=10, seed=0, where=Dist())
+    batch = batches(0)
+    again = batches(0)
+    assert torch.equal(batch.distill_views, again.distill_views)  # a function of the step
+    assert batch.subset_a[0] == 0
+    assert batch.subset_b[0] == 0
+    assert batch.target_views.shape[0] == int(batch.target_mask.sum()) > 0
+    loss, scalars = JointObjective(parts, cfg.policy.lambda_tv)(batch, torch.Generator())
+    assert set(scalars) == {"distill", "rf", "l1", "smooth"}
+    torch.autograd.backward(loss)
+
+    def reached(module):
+        return any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
+
+    assert reached(parts.teacher.online)
+    assert reached(parts.teacher.predictor)
+    assert reached(parts.imagine.memory)
+    assert reached(parts.imagine.dit)
+    assert reached(parts.policy.readout)
+    assert reached(parts.policy.head)
+    assert all(p.grad is None for p in parts.teacher.target.parameters())
+
+
+def test_run_writes_its_parts_and_resumes_exactly(tmp_path, cfg, store, cache):
+    kw = {
+        "cache_dir": cache,
+        "steps": 4,
+        "batch_size": 2,
+        "window": 3,
+        "language": "hashed",
+        "checkpoint_every": 2,
+        "progress": False,
+    }
+    run = train_joint(cfg, store, tmp_path / "a", **kw)
+    for key in ("teacher_disagreement", "imagine_sci", "policy_l1"):
+        assert key in run.before
+        assert key in run.after
+    report = json.loads((tmp_path / "a" / "report.json").read_text())
+    assert report["after"] == run.after
+    model = LifdModel.load(tmp_path / "a" / "model")
+    teacher = load_file(tmp_path / "a" / "teacher.safetensors")
+    assert torch.equal(model.teacher.target.queries, teacher["target.queries"])
+    fresh = Teacher(cfg.teacher, cfg.d).state_dict()
+    assert not torch.equal(teacher["target.queries"], fresh["target.queries"])  # EMA moved
+    train_joint(cfg, store, tmp_path / "b", stop_after=3, evaluate=False, **kw)
+    again = train_joint(cfg, store, tmp_path / "b", evaluate=False, **kw)
+    assert again.resumed_from == 3
+    other = load_file(tmp_path / "b" / "teacher.safetensors")
+    assert all(torch.equal(teacher[k], other[k]) for k in teacher)
+    a = load_file(tmp_path / "a" / "policy.safetensors")
+    b = load_file(tmp_path / "b" / "policy.safetensors")
+    assert all(torch.equal(a[k], b[k]) for k in a)
