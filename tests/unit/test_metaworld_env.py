@@ -180,3 +180,31 @@ def test_proprio_follows_the_hand_and_gripper(env):
     assert obs["hand_pos"][2] > z0 + 0.03  # +z raises the hand (1 cm per step at most)
     assert obs["gripper"][0] < opened - 0.1  # +1 closes the fingers
     assert env.observation_space.contains(obs)
+
+
+def test_rig_cameras_leave_the_benchmark_model_unchanged():
+    import mujoco
+
+    from lifd.envs.cameras import VIEW_NAMES
+    from lifd.envs.metaworld.rig import metaworld_rig
+
+    plain = mw_sim.new_sim("push-v3", None)
+    rigged = mw_sim.new_sim("push-v3", metaworld_rig())
+    a, b = plain.model, rigged.model
+    assert b.ncam == a.ncam + 7
+    names_a = {a.camera(i).name for i in range(a.ncam)}
+    names_b = {b.camera(i).name for i in range(b.ncam)}
+    assert names_b == names_a | set(VIEW_NAMES)
+    for field in ("nbody", "ngeom", "nsite", "njnt", "nq", "nu", "neq"):
+        assert getattr(a, field) == getattr(b, field), field
+    assert [a.geom(i).name for i in range(a.ngeom)] == [b.geom(i).name for i in range(b.ngeom)]
+    # The mocap weld got MetaWorld's reset values in its first 11 numbers (MuJoCo 3.17 has 12).
+    weld = int(np.nonzero(b.eq_type == mujoco.mjtEq.mjEQ_WELD)[0][0])
+    np.testing.assert_array_equal(b.eq_data[weld, :11], mw_sim._WELD_RESET)
+    # Same layout seed, same state, cameras or not.
+    state_a, layout_a = mw_sim.reset_layout(plain, 11)
+    state_b, layout_b = mw_sim.reset_layout(rigged, 11)
+    np.testing.assert_array_equal(layout_a, layout_b)
+    np.testing.assert_allclose(state_a, state_b, atol=1e-9)
+    assert issubclass(type(rigged), type(rigged).__mro__[1])
+    assert type(rigged).__mro__[1].__name__ == "SawyerPushEnvV3"

@@ -9,9 +9,10 @@ relative pose, torque scale) and keep the compiler's value of the 12th.
 
 Cameras: the env class compiles its XML through ``mujoco.MjSpec`` and adds the rig's cameras
 to the world body before compiling. Cameras carry no degrees of freedom, so body, geom, site,
-joint and actuator indices are the benchmark's own. Nothing under site-packages is changed:
-each task gets a subclass of its benchmark class (``isinstance`` checks in MetaWorld's
-``set_task`` still pass).
+joint and actuator indices are the benchmark's own (camera indices are not: world cameras come
+first, so the hand's ``behindGripper``/``gripperPOV`` move up by seven; use camera names).
+Nothing under site-packages is changed: each task gets a subclass of its benchmark class
+(``isinstance`` checks in MetaWorld's ``set_task`` still pass).
 
 Seeded layouts (FEASIBILITY.md section 1): a v3 env ignores ``reset(seed=...)``. A layout
 (the task's ``rand_vec``: object and goal positions) comes from the env's own generator when
