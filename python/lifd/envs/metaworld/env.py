@@ -95,16 +95,18 @@ class MetaWorldConfig:
         for name in ("resolution", "view_resolution"):
             value = getattr(self, name)
             try:
-                ok = len(value) == 2
-                check_resolution(*value)
-            except (TypeError, InvalidInputError):
-                ok = False
-            if not ok:
-                raise ConfigError(f"{name} must be two positive integers (W, H), got {value!r}")
+                if len(value) != 2:
+                    raise TypeError
+                object.__setattr__(self, name, check_resolution(*value))
+            except (TypeError, ValueError, InvalidInputError):
+                raise ConfigError(
+                    f"{name} must be two positive integers (W, H), got {value!r}"
+                ) from None
         steps = self.max_steps
         if not _is_int(steps) or not 1 <= steps <= MAX_STEPS:
             raise ConfigError(f"max_steps must be an integer in [1, {MAX_STEPS}], got {steps!r}")
-        if not 0.0 < self.fovy < 180.0:
+        fovy: object = self.fovy
+        if not isinstance(fovy, int | float) or not 0.0 < fovy < 180.0:
             raise ConfigError(f"fovy must be in (0, 180) degrees, got {self.fovy!r}")
 
 
