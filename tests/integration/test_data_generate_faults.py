@@ -8,6 +8,10 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,11 +19,13 @@ import pytest
 from lifd.data.generate import GenerateConfig, GenerationError, generate
 from lifd.data.schema import DemoReader
 from lifd.envs.render import ViewFrames
+from lifd.errors import StoreIOError
 
 # Spawning workers costs seconds (each imports numpy, MuJoCo and lifd afresh).
 pytestmark = pytest.mark.slow
 
 KILL_MARKER = "LIFD_TEST_KILL_MARKER"
+STEP_SLEEP = "LIFD_TEST_STEP_SLEEP"
 
 
 class _Env:
@@ -33,6 +39,7 @@ class _Env:
         return {"rgb": rng.integers(0, 256, (self.h, self.w, 3), dtype=np.uint8), "t": self.t}
 
     def step(self, action):
+        time.sleep(float(os.environ.get(STEP_SLEEP, "0")))
         self.t += 1
         return self.obs(), 0.0, self.t >= 3 + self.seed % 4, False, {"success": self.seed % 4 != 1}
 
@@ -171,6 +178,40 @@ def test_a_killed_worker_leaves_finished_episodes_intact_and_a_rerun_completes(
     assert summary.skipped == len(partial)
     assert summary.written == 8 - len(partial)
     _assert_same(_contents(out), reference)
+
+
+def test_a_killed_generator_resumes_where_it_stopped(tmp_path):
+    out = tmp_path / "d"
+    script = (
+        "import sys; sys.path.insert(0, sys.argv[1]);"
+        "from lifd.envs.suite import register_suite;"
+        "register_suite('spawn_fake', 'test_data_generate_faults:SpawnSuite');"
+        "from test_data_generate_faults import _cfg;"
+        "from lifd.data.generate import generate;"
+        "generate(_cfg(1), sys.argv[2], progress=False)"
+    )
+    env = dict(os.environ, **{STEP_SLEEP: "0.05"})
+    here = str(Path(__file__).parent)
+    proc = subprocess.Popen([sys.executable, "-c", script, here, str(out)], env=env)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                if len(DemoReader(out)) >= 2:
+                    break
+            except StoreIOError:  # not created yet
+                pass
+            time.sleep(0.05)
+        assert proc.poll() is None, "the generator ended before it could be killed"
+        proc.send_signal(signal.SIGKILL)  # mid-episode: no clean-up at all
+    finally:
+        proc.wait(timeout=30)
+    partial = _contents(out)
+    assert 2 <= len(partial) < 8
+    summary = generate(_cfg(1), out, progress=False)
+    assert (summary.skipped, summary.written) == (len(partial), 8 - len(partial))
+    generate(_cfg(1), tmp_path / "reference", progress=False)
+    _assert_same(_contents(out), _contents(tmp_path / "reference"))
 
 
 def test_ur5e_demos_do_not_depend_on_the_worker_count(tmp_path):
