@@ -26,7 +26,7 @@ def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action i
     gen.add_argument(
         "--tasks", default="", help="comma-separated tasks, e.g. OM,SA (default: all of the suite)"
     )
-    gen.add_argument("--demos", type=int, default=10, help="successful demos per task")
+    gen.add_argument("--demos", type=int, default=10, help="successful demos per task (default 10)")
     gen.add_argument(
         "--resolution", default="112", help="policy view size, N or WxH pixels (default 112)"
     )
