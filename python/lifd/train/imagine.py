@@ -58,7 +58,10 @@ __all__ = [
 
 @dataclass
 class ImagineRun:
-    """What a stage-3 run did (held-out metrics before and after, steps, wall time)."""
+    """What a stage-3 run did (held-out metrics before and after, steps, wall time).
+
+    ``model`` is this process's trained Imagine (under DDP every rank holds an equal copy).
+    """
 
     out_dir: Path
     steps: int
@@ -67,6 +70,7 @@ class ImagineRun:
     seconds: float
     samples_per_s: float
     resumed_from: int | None = None
+    model: Imagine | None = None
 
 
 def imagine_window_loss(
@@ -293,4 +297,4 @@ def train_imagine(
             "seconds": seconds,
         }
         (out / "report.json").write_text(json.dumps(report, indent=1))
-    return ImagineRun(out, steps, before, after, seconds, rate, result.resumed_from)
+    return ImagineRun(out, steps, before, after, seconds, rate, result.resumed_from, imagine)

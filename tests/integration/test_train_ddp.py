@@ -1,0 +1,72 @@
+"""DDP under torchrun: two gloo processes train Imagine with averaged gradients, rank 0 writes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from lifd.train.fixture import synthetic_demo_store
+
+pytestmark = pytest.mark.slow
+
+WORKER = textwrap.dedent(
+    """
+    import json, sys
+    from pathlib import Path
+
+    import torch
+
+    from lifd.config import apply_overrides, preset
+    from lifd.train.distributed import all_equal, init_from_env, shutdown
+    from lifd.train.fixture import SMALL_OVERRIDES
+    from lifd.train.imagine import train_imagine
+    from lifd.train.parts import fresh_imagine
+
+    store, out = sys.argv[1], Path(sys.argv[2])
+    cfg = apply_overrides(preset("tiny"), list(SMALL_OVERRIDES))
+    where = init_from_env(device="cpu")
+    run = train_imagine(
+        cfg, store, out / "run", steps=3, batch_size=2, window=3, language="hashed",
+        checkpoint_every=1, progress=False, where=where, evaluate=False,
+    )
+    assert run.model is not None
+    flat = torch.cat([p.detach().reshape(-1) for p in run.model.parameters()])
+    same = all_equal(flat, where)  # this rank's own replica against the other's
+    start = fresh_imagine(cfg)
+    moved = not torch.equal(flat, torch.cat([p.reshape(-1) for p in start.parameters()]))
+    (out / f"rank{where.rank}.json").write_text(
+        json.dumps({"rank": where.rank, "world": where.world, "equal": same, "moved": moved})
+    )
+    shutdown()
+    """
+)
+
+
+def test_two_gloo_processes_stay_in_step_and_only_rank_zero_writes(tmp_path):
+    store = synthetic_demo_store(tmp_path / "demos", episodes=4, steps=6)
+    script = tmp_path / "worker.py"
+    script.write_text(WORKER)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
+    done = subprocess.run(
+        [*cmd, str(script), str(store), str(tmp_path)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr[-4000:]
+    ranks = [json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1)]
+    assert [r["world"] for r in ranks] == [2, 2]
+    assert all(r["equal"] for r in ranks)  # DDP kept both replicas identical
+    assert all(r["moved"] for r in ranks)  # and they trained
+    report = json.loads((tmp_path / "run" / "report.json").read_text())
+    assert report["world_size"] == 2
+    rows = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["step"] for x in rows] == [1, 2, 3]  # one writer, no duplicates
