@@ -48,6 +48,7 @@ bench: setup ## criterion benches, then the Python side-by-side comparison
 	$(VENV)/python benches/python/bench_encoder.py
 	$(VENV)/python benches/python/bench_render.py
 	$(VENV)/python benches/python/bench_act.py
+	$(VENV)/python benches/python/bench_train.py
 	$(VENV)/python benches/python/bench_control_timing.py
 
 fmt: ## apply rustfmt and ruff format
