@@ -174,3 +174,21 @@ def test_gymnasium_ids_make_the_env():
         assert info["layout_seed"] == 2
     finally:
         env.close()
+
+
+@needs_metaworld
+def test_reliability_command_prints_and_writes_results(tmp_path, capsys):
+    from lifd.envs.metaworld.reliability import main, measure_expert
+
+    out = tmp_path / "experts.json"
+    assert main(["--seeds", "2", "--tasks", "reach", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "reach-v3" in printed
+    assert "2/2" in printed
+    assert "below 90%: none" in printed
+    rows = json.loads(out.read_text())
+    assert rows[0]["task"] == "reach-v3"
+    assert rows[0]["rate"] == 1.0
+    assert rows[0]["seeds"] == [0, 1]
+    with pytest.raises(ConfigError, match="at least one seed"):
+        measure_expert("reach", [])
