@@ -61,6 +61,7 @@ world-from-camera) of the policy camera and ``world_from_base`` (4x4).
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -478,5 +479,6 @@ def write_demo(
             store.extend(part)
         return store.end_episode()
     except BaseException:
-        store.abort_episode()
+        with contextlib.suppress(Exception):  # the first error is the one to report
+            store.abort_episode()
         raise
