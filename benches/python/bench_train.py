@@ -35,7 +35,7 @@ from lifd.train.cache import build_scenes, images_to_tensor, module_fingerprint
 from lifd.train.distributed import Dist
 from lifd.train.fixture import synthetic_demo_store
 from lifd.train.imagine import ImagineObjective
-from lifd.train.joint import JointObjective, JointParts, _Batches
+from lifd.train.joint import JointBatches, JointObjective, JointParts
 from lifd.train.parts import fresh_imagine, frozen_encoder, frozen_teacher, prepare_caches
 from lifd.train.policy import PolicyObjective, fresh_policy
 from lifd.train.windows import TrainData, WindowBatch
@@ -197,7 +197,7 @@ def main() -> None:
         parts = JointParts(
             type(teacher)(cfg.teacher, cfg.d), fresh_imagine(cfg), fresh_policy(cfg, norm)
         ).train()
-        joint_batches = _Batches(
+        joint_batches = JointBatches(
             plain, plain.view_lst(caches.views), b, t, args.steps + 1, 0, Dist()
         )
         ours = steps_per_s(JointObjective(parts, cfg.policy.lambda_tv), joint_batches, args.steps)

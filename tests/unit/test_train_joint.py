@@ -13,7 +13,7 @@ from lifd.look.teacher import Teacher
 from lifd.model import LifdModel
 from lifd.train.distributed import Dist
 from lifd.train.fixture import SMALL_OVERRIDES, synthetic_demo_store
-from lifd.train.joint import JointObjective, JointParts, _Batches, train_joint
+from lifd.train.joint import JointBatches, JointObjective, JointParts, train_joint
 from lifd.train.parts import fresh_imagine, frozen_encoder, prepare_caches
 from lifd.train.policy import fresh_policy
 from lifd.train.windows import TrainData
@@ -59,7 +59,7 @@ def test_one_step_reaches_every_trained_part_and_not_the_ema(cfg, store, cache):
     parts = JointParts(
         Teacher(cfg.teacher, cfg.d), fresh_imagine(cfg), fresh_policy(cfg, data.normalizer())
     ).train()
-    batches = _Batches(data, views, batch=3, window=4, steps=10, seed=0, where=Dist())
+    batches = JointBatches(data, views, batch=3, window=4, steps=10, seed=0, where=Dist())
     batch = batches(0)
     again = batches(0)
     assert torch.equal(batch.distill_views, again.distill_views)  # a function of the step

@@ -63,7 +63,7 @@ from lifd.train.policy import PolicyParts, evaluate_policy, fresh_policy
 from lifd.train.teacher import evaluate_teacher
 from lifd.train.windows import TrainData, WindowBatch
 
-__all__ = ["JointBatch", "JointObjective", "JointParts", "JointRun", "train_joint"]
+__all__ = ["JointBatch", "JointBatches", "JointObjective", "JointParts", "JointRun", "train_joint"]
 
 
 @dataclass
@@ -170,8 +170,18 @@ def _one_step_scene(imagine: Imagine, ctx: ImagineContext, generator: torch.Gene
     return scene
 
 
-class _Batches:
-    """Step -> :class:`JointBatch` (a function of the step and rank only, for exact resume)."""
+class JointBatches:
+    """Step -> :class:`JointBatch` (a function of the step and rank only, for exact resume).
+
+    Args:
+        data: the frames cache with its split (windows from training episodes).
+        views: episode -> (K, V, N, d) view LST (:meth:`TrainData.view_lst`).
+        batch: B windows and B distillation view sets per step.
+        window: T.
+        steps: the run's total steps (the curriculum's schedule).
+        seed: draws depend on ``(seed, step, rank)``.
+        where: the process group (rank, device).
+    """
 
     def __init__(
         self,
@@ -192,6 +202,7 @@ class _Batches:
         self.num_views = next(iter(views.values())).shape[1]
 
     def __call__(self, step: int) -> JointBatch:
+        """The inputs of optimiser step ``step`` on this rank, on its device."""
         win = self.data.sample(self.batch, self.window, step, self.where.rank)
         mask = win.view_row >= 0
         idx = mask.nonzero().tolist()
@@ -340,7 +351,7 @@ def train_joint(
         objective=JointObjective(parts, config.policy.lambda_tv),
         trained=parts,
         params=[p for p in parts.parameters() if p.requires_grad],
-        batches=_Batches(data, views, batch_size, window, steps, config.train.seed, where),
+        batches=JointBatches(data, views, batch_size, window, steps, config.train.seed, where),
         batch_size=batch_size,
         steps=steps,
         out=out,
