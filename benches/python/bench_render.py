@@ -13,11 +13,46 @@ same UR5e tabletop scene (family ``--task``, seed 0, states along the scripted e
   render with ``enable_depth_rendering`` (1 + 7 x 2 = 15 passes per frame).
 
 Each is run in one process and in ``--workers`` (2) spawned processes rendering concurrently
-(throughput = all frames / wall time between a common start and the last finish). The run then
-measures the rest of a recorded step (physics and the expert, no rendering), the policy view
-alone at 112 and 224 px, and the bytes per step of a demo store written from the rendered
-frames (LZ4, training views every 5th step), and prints the cost of the smoke, CI and
-paper-scale UR5e datasets from those numbers.
+(throughput = all frames / wall time between a common start and the last finish); the
+one-process rows also give the process's CPU time per frame (llvmpipe's threads included),
+which on a shared machine moves far less with the load than wall time does. The run then
+measures, in CPU time, the rest of a recorded step (physics and the expert, no rendering), the
+policy view and the seven views at 112 and 224 px, and the bytes per step of a demo store
+written from the rendered frames (LZ4, training views every 5th step), and prints the cost of
+the smoke, CI and paper-scale UR5e datasets from those numbers.
+
+Measured (defaults, 2026-12-17, on a 2-vCPU Intel Xeon VM without GPU, Mesa llvmpipe through
+EGL, shared with six other jobs: load average 13-18 on 2 cores, so this process got roughly a
+tenth of a core and the wall times are mostly waiting):
+
+==============================  ========  ===========  ==============  ============
+renderer (224 px, 8 images)     workers   frames/s     vs defaults     CPU ms/frame
+==============================  ========  ===========  ==============  ============
+mujoco defaults                 1         0.71         1.0x            332
+mujoco defaults                 2         0.66         1.0x
+lifd RGBDRenderer               1         1.83         2.6x            102
+lifd RGBDRenderer               2         2.95         4.5x
+==============================  ========  ===========  ==============  ============
+
+By CPU time the generator's path does a frame with 3.2x less work than MuJoCo's defaults on
+this scene (the issue's goal is 5x: the procedural UR5e is made of primitives, so shadows and
+MSAA cost less here than on MetaWorld's meshes, FEASIBILITY.md section 3); two workers gave
+1.6x the frames of one on a machine with no idle core (earlier runs: 1.2x to 1.9x). Per step
+in CPU time: physics + expert 31.5 ms, policy view 8.6 ms (112 px) / 10.4 ms (224 px), seven
+views with depth 58 / 81 ms; a store takes 17 kB/step at 112 px and 44 kB/step at 224 px
+(views every 5th step). Dataset costs at one idle core per worker (CPU time x steps):
+
+=======  ======  ======  ==============  ==============  =======
+dataset  demos   steps   min, 1 worker   min, 2 workers  GB
+=======  ======  ======  ==============  ==============  =======
+smoke    8       1036    0.9             0.6             0.02
+CI       40      5180    4.5             2.8             0.09
+paper    200     25900   25.0            15.5            1.14
+=======  ======  ======  ==============  ==============  =======
+
+(smoke and CI: the 4 UR5e families x 2 and x 10 demos at 112 px; paper: 4 x 50 at 224 px; all
+with the 7 views every 5th step.) On this loaded machine wall time was about 10x the CPU time
+(a 2-demo OM run at 48 px took 29 s).
 
 Run ``python benches/python/bench_render.py`` (``--frames 20`` per configuration, about 2-5 min
 on a loaded 2-core machine); ``--help`` lists the options. The numbers printed depend on the
@@ -63,6 +98,9 @@ def _states(task: str, count: int) -> tuple[Any, list[np.ndarray]]:
     return env, snaps
 
 
+_CPU: dict[str, float] = {}
+
+
 def _pose(mujoco: Any, model: Any, data: Any, qpos: np.ndarray) -> None:
     data.qpos[:] = qpos
     mujoco.mj_forward(model, data)
@@ -70,6 +108,9 @@ def _pose(mujoco: Any, model: Any, data: Any, qpos: np.ndarray) -> None:
 
 def render_frames(mode: str, task: str, size: int, frames: int, start: Any = None) -> float:
     """Renders ``frames`` frames in ``mode`` (``lifd`` or ``mujoco``); returns the seconds taken.
+
+    The process's CPU time over the same frames (all threads, llvmpipe's included) goes to
+    ``_CPU[mode]``: unlike wall time it hardly moves with the machine's load.
 
     ``start`` (a multiprocessing barrier) lines concurrent workers up after their set-up.
     """
@@ -111,11 +152,12 @@ def render_frames(mode: str, task: str, size: int, frames: int, start: Any = Non
     one()  # warm-up: GL set-up and first uploads
     if start is not None:
         start.wait()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for k in range(frames):
         _pose(mujoco, model, data, snaps[k % len(snaps)])
         one()
     seconds = time.perf_counter() - t0
+    _CPU[mode] = (time.process_time() - c0) / frames
     close()
     env.close()
     return seconds
@@ -142,7 +184,7 @@ def parallel_fps(mode: str, task: str, size: int, frames: int, workers: int) -> 
 
 
 def sim_seconds_per_step(task: str, steps: int) -> float:
-    """Physics + expert per control step, no rendering (after one warm-up episode start)."""
+    """CPU seconds of physics + expert per control step, no rendering (after the first reset)."""
     from lifd.envs.ur5e.env import EnvConfig, UR5eTabletopEnv
     from lifd.envs.ur5e.experts import ScriptedExpert
 
@@ -150,7 +192,7 @@ def sim_seconds_per_step(task: str, steps: int) -> float:
     expert = ScriptedExpert(env)
     obs, _ = env.reset(seed=1)
     expert.reset()
-    t0 = time.perf_counter()
+    c0 = time.process_time()
     done = 0
     while done < steps:
         obs, _, term, trunc, _ = env.step(expert.act(obs))
@@ -158,11 +200,11 @@ def sim_seconds_per_step(task: str, steps: int) -> float:
         if term or trunc:
             obs, _ = env.reset(seed=1 + done)
             expert.reset()
-    return (time.perf_counter() - t0) / steps
+    return (time.process_time() - c0) / steps
 
 
-def policy_and_store(task: str, size: int, view_every: int) -> tuple[float, float]:
-    """(seconds per policy-view render, bytes per stored step) at ``size`` px."""
+def policy_and_store(task: str, size: int, view_every: int) -> tuple[float, float, float]:
+    """At ``size`` px: CPU seconds per policy view, per 7 views with depth, bytes per step."""
     import mujoco
 
     from lifd.data.schema import SCHEMA_VERSION, DemoMeta, demo_fields, write_demo
@@ -177,14 +219,16 @@ def policy_and_store(task: str, size: int, view_every: int) -> tuple[float, floa
     with RGBDRenderer(model, size, size) as renderer:
         _pose(mujoco, model, data, snaps[0])
         renderer.render(data, "front")
-        t0 = time.perf_counter()
+        c0 = time.process_time()
         for t in range(steps):
             _pose(mujoco, model, data, snaps[t * len(snaps) // steps])
             rgb.append(renderer.render(data, "front").rgb)
-        policy = (time.perf_counter() - t0) / steps
+        policy = (time.process_time() - c0) / steps
+        c0 = time.process_time()
         for t in range(0, steps, view_every):
             _pose(mujoco, model, data, snaps[t * len(snaps) // steps])
             views.append(renderer.render_views(data, list(VIEWS)))
+        seven = (time.process_time() - c0) / len(views)
     env.close()
     meta = DemoMeta(
         suite="ur5e",
@@ -225,7 +269,7 @@ def policy_and_store(task: str, size: int, view_every: int) -> tuple[float, floa
                 },
             )
         size_bytes = sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
-    return policy, size_bytes / steps
+    return policy, seven, size_bytes / steps
 
 
 def main() -> None:
@@ -250,16 +294,24 @@ def main() -> None:
     )
     fps: dict[tuple[str, int], float] = {}
     for mode in ("mujoco", "lifd"):
-        fps[(mode, 1)] = args.frames / render_frames(mode, args.task, args.size, args.frames)
         fps[(mode, args.workers)] = parallel_fps(
             mode, args.task, args.size, args.frames, args.workers
         )
-    print(f"{'renderer':<34}{'workers':>8}{'frames/s':>10}{'ms/frame':>10}{'vs default':>12}")
+    cpu: dict[str, float] = {}
+    for mode in ("mujoco", "lifd"):
+        fps[(mode, 1)] = args.frames / render_frames(mode, args.task, args.size, args.frames)
+        cpu[mode] = _CPU[mode]
+    print(
+        f"{'renderer':<34}{'workers':>8}{'frames/s':>10}{'ms/frame':>10}{'vs default':>12}"
+        f"{'CPU ms/frame':>14}"
+    )
     for mode, label in (("mujoco", "mujoco defaults (MSAA, shadows...)"), ("lifd", "lifd")):
         for w in (1, args.workers):
             f = fps[(mode, w)]
             ratio = f / fps[("mujoco", w)]
-            print(f"{label:<34}{w:>8}{f:>10.2f}{1e3 / f:>10.1f}{ratio:>11.1f}x")
+            extra = f"{cpu[mode] * 1e3:>14.0f}" if w == 1 else ""
+            print(f"{label:<34}{w:>8}{f:>10.2f}{1e3 / f:>10.1f}{ratio:>11.1f}x{extra}")
+    print(f"CPU time per frame, mujoco defaults / lifd: {cpu['mujoco'] / cpu['lifd']:.1f}x")
     scale = fps[("lifd", args.workers)] / fps[("lifd", 1)]
     print(f"lifd scaling with {args.workers} workers: {scale:.2f}x\n")
 
@@ -272,34 +324,32 @@ def main() -> None:
     )
     per_size: dict[int, tuple[float, float, float]] = {}
     for size in sorted({r[2] for r in rows}):
-        policy, nbytes = policy_and_store(args.task, size, k)
-        views = (1.0 / fps[("lifd", 1)] - policy) if size == args.size else None
-        if views is None:
-            views = render_frames("lifd", args.task, size, max(4, args.frames // 4))
-            views = views / max(4, args.frames // 4) - policy
-        per_size[size] = (policy, views, nbytes)
+        per_size[size] = policy_and_store(args.task, size, k)
+        policy, seven, nbytes = per_size[size]
         print(
-            f"{size} px: policy view {policy * 1e3:.1f} ms, 7 views with depth "
-            f"{views * 1e3:.1f} ms, stored {nbytes / 1e3:.0f} kB/step (views every {k}th step)"
+            f"{size} px: policy view {policy * 1e3:.1f} CPU ms, 7 views with depth "
+            f"{seven * 1e3:.1f} CPU ms, stored {nbytes / 1e3:.0f} kB/step (views every {k}th step)"
         )
-    print(f"physics + expert: {sim * 1e3:.1f} ms per control step (no rendering)\n")
+    print(f"physics + expert: {sim * 1e3:.1f} CPU ms per control step (no rendering)\n")
     mean_steps = sum(EXPERT_STEPS.values()) / len(EXPERT_STEPS)
     print(
-        f"{'dataset':<8}{'demos':>7}{'steps':>9}{'min (1 w)':>11}{'min (2 w)':>11}{'GB':>8}  what"
+        f"{'dataset':<8}{'demos':>7}{'steps':>9}{'min (1 w)':>11}"
+        f"{f'min ({args.workers} w)':>11}{'GB':>8}  what"
     )
     for name, per_family, size, what in rows:
         demos = per_family * len(EXPERT_STEPS)
         steps = demos * mean_steps
-        policy, views, nbytes = per_size[size]
-        step_s = sim + policy + views / k
-        minutes = steps * step_s / 60
+        policy, seven, nbytes = per_size[size]
+        minutes = steps * (sim + policy + seven / k) / 60
         print(
             f"{name:<8}{demos:>7}{steps:>9.0f}{minutes:>11.1f}{minutes / scale:>11.1f}"
             f"{steps * nbytes / 1e9:>8.2f}  {what}"
         )
     print(
-        f"\n(steps: mean expert lengths {EXPERT_STEPS}; 2-worker minutes use the measured "
-        f"render scaling {scale:.2f}x; load average {os.getloadavg()[0]:.1f} at the end)"
+        f"\n(minutes: CPU time per step x steps, i.e. one idle core per worker, the load of this "
+        f"machine taken out; {args.workers}-worker minutes divide by the measured wall-time "
+        f"scaling {scale:.2f}x; steps: mean expert lengths {EXPERT_STEPS}; load average "
+        f"{os.getloadavg()[0]:.1f} at the end)"
     )
 
 
