@@ -1,0 +1,203 @@
+"""Staged schedule: look -> teacher -> imagine -> policy, each frozen after (``lifd train staged``).
+
+1. **look** (:func:`lifd.train.look.train_look`): LoRA + heads on multi-view geometry.
+2. **teacher** (:func:`lifd.train.teacher.train_teacher`) on the demo store's training views,
+   encoded by the stage-1 encoder (held-out episodes' views score it).
+3. **imagine** (:func:`lifd.train.imagine.train_imagine`) toward the frozen teacher's targets;
+   the FiLM-only ablation is trained the same number of steps beside it, for the comparison.
+4. **policy** (:func:`lifd.train.policy.train_policy`) on scenes of the frozen Imagine.
+
+Every stage writes its own folder under the run (``look/``, ``teacher/``, ``imagine/``,
+``imagine-film-only/``, ``policy/``) and is resumed there; the feature caches are shared in
+``cache/``. The run's ``report.json`` (printed by the CLI) holds the proof numbers on held-out
+episodes: the teacher's two-subset disagreement and collapse metrics before and after, the SCI of
+generated tokens against the teacher for an untrained Imagine, the FiLM-only ablation and the
+trained Imagine, and the policy's validation L1 before and after.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from lifd.config import LifdConfig, apply_overrides
+from lifd.train.distributed import Dist, init_from_env
+from lifd.train.imagine import train_imagine
+from lifd.train.look import train_look
+from lifd.train.parts import LanguageChoice, frozen_encoder, prepare_caches
+from lifd.train.policy import train_policy
+from lifd.train.teacher import train_teacher
+from lifd.train.windows import TrainData
+
+__all__ = ["StagedRun", "train_staged"]
+
+
+@dataclass
+class StagedRun:
+    """The proof numbers of a staged run (also in ``report.json``).
+
+    Attributes:
+        out_dir: the run folder.
+        report: ``teacher`` (before/after metrics), ``sci`` (untrained, film_only, trained),
+            ``policy_l1`` (before, after), ``stages`` (per-stage seconds and samples/s).
+        seconds: wall time.
+    """
+
+    out_dir: Path
+    report: dict[str, Any]
+    seconds: float
+
+
+def train_staged(
+    config: LifdConfig,
+    store: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    *,
+    steps: int | None = None,
+    look_steps: int | None = None,
+    batch_size: int | None = None,
+    window: int | None = None,
+    scene_steps: int = 4,
+    held_out: float = 0.2,
+    language: LanguageChoice = "minilm",
+    resume: bool = True,
+    checkpoint_every: int = 50,
+    progress: bool = True,
+    where: Dist | None = None,
+) -> StagedRun:
+    """Run the four stages one after another on a demo store; write ``report.json``.
+
+    Args:
+        config: the whole config.
+        store: the demo store.
+        out_dir: the run folder (each stage resumes in its subfolder).
+        steps: optimiser steps of the teacher, Imagine and policy stages (``train.steps``).
+        look_steps: steps of stage 1 (default ``steps``; 0 skips it: an unadapted E).
+        batch_size: per-step batch of every stage (``train.batch_size``).
+        window: T of the recurrent stages (``train.window``).
+        scene_steps: J of the scenes the policy trains on.
+        held_out: fraction of episodes held out (the same split in every stage).
+        language: sentence encoder for ``e_L``.
+        resume: resume each stage in its folder.
+        checkpoint_every: steps between checkpoints.
+        progress: progress bars.
+        where: the process group (default :func:`init_from_env`); stages 1-2 run on rank 0
+            alone, the recurrent stages on every rank.
+
+    Returns:
+        A :class:`StagedRun`.
+    """
+    started = time.perf_counter()
+    where = init_from_env() if where is None else where
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    steps = config.train.steps if steps is None else steps
+    look_steps = steps if look_steps is None else look_steps
+    cache = out / "cache"
+    stages: dict[str, Any] = {}
+
+    encoder_path: Path | None = None
+    if look_steps > 0:
+        if where.is_main:
+            run = train_look(
+                config,
+                out / "look",
+                steps=look_steps,
+                batch_size=batch_size,
+                resume=resume,
+                checkpoint_every=checkpoint_every,
+                progress=progress,
+            )
+            stages["look"] = {"seconds": run.seconds, "before": run.before, "after": run.after}
+        where.barrier()
+        encoder_path = out / "look" / "encoder.safetensors"
+
+    encoder = frozen_encoder(config, encoder_path).to(where.device)
+    caches = prepare_caches(
+        config,
+        store,
+        cache,
+        encoder,
+        None,
+        language=language,
+        where=where,
+        progress=progress and where.is_main,
+    )
+    data = TrainData(caches.frames, held_out=held_out, seed=config.train.seed)
+    views = data.view_lst(caches.views)
+    train_views = [views[int(e)] for e in data.train_episodes if int(e) in views]
+    held_views = [views[int(e)] for e in data.held_out_episodes if int(e) in views]
+    pool = torch.cat(train_views)
+    held = torch.cat(held_views) if held_views else pool
+    teacher_path = out / "teacher" / "teacher.safetensors"
+    if where.is_main:
+        trun = train_teacher(
+            config,
+            out / "teacher",
+            steps=steps,
+            batch_size=batch_size,
+            resume=resume,
+            checkpoint_every=checkpoint_every,
+            progress=progress,
+            pool=pool.to(where.device),
+            held_out_pool=[held.to(where.device)],
+        )
+        stages["teacher"] = {"seconds": trun.seconds}
+        teacher_report = {"before": trun.before, "after": trun.after}
+    where.barrier()
+
+    common: dict[str, Any] = {
+        "encoder_path": encoder_path,
+        "teacher_path": teacher_path,
+        "cache_dir": cache,
+        "steps": steps,
+        "batch_size": batch_size,
+        "window": window,
+        "held_out": held_out,
+        "language": language,
+        "resume": resume,
+        "checkpoint_every": checkpoint_every,
+        "progress": progress,
+        "where": where,
+    }
+    irun = train_imagine(config, store, out / "imagine", **common)
+    film = apply_overrides(config, ["ablation.film_only=true"])
+    frun = train_imagine(film, store, out / "imagine-film-only", **common)
+    prun = train_policy(
+        config,
+        store,
+        out / "policy",
+        imagine_path=out / "imagine" / "imagine.safetensors",
+        scene_steps=scene_steps,
+        **common,
+    )
+    for name, r in (("imagine", irun), ("imagine_film_only", frun), ("policy", prun)):
+        stages[name] = {"seconds": r.seconds, "samples_per_s": r.samples_per_s}
+
+    report: dict[str, Any] = {}
+    if where.is_main:
+        report = {
+            "steps": steps,
+            "look_steps": look_steps,
+            "episodes": {
+                "train": len(data.train_episodes),
+                "held_out": len(data.held_out_episodes),
+            },
+            "teacher": teacher_report,
+            "sci": {
+                "untrained": irun.before["sci"],
+                "film_only": frun.after["sci"],
+                "trained": irun.after["sci"],
+            },
+            "policy_l1": {"before": prun.before["l1"], "after": prun.after["l1"]},
+            "stages": stages,
+            "seconds": time.perf_counter() - started,
+        }
+        (out / "report.json").write_text(json.dumps(report, indent=1))
+    return StagedRun(out, report, time.perf_counter() - started)

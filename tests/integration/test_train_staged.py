@@ -1,0 +1,48 @@
+"""The Staged schedule end to end on a tiny procedural demo store: the proof numbers move."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from lifd.cli.main import main
+from lifd.train.fixture import SMALL_OVERRIDES, synthetic_demo_store
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """One intra-op thread: on the shared 2-core machine more threads only contend."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_staged_run_improves_teacher_imagine_and_policy(tmp_path, capsys):
+    store = synthetic_demo_store(tmp_path / "demos", episodes=10, steps=12, view_every=2)
+    args = ["train", "staged", "--store", str(store), "--out", str(tmp_path / "run")]
+    args += ["--steps", "60", "--look-steps", "2", "--batch-size", "8", "--window", "4"]
+    args += ["--language", "hashed", "--quiet", "--preset", "tiny"]
+    for item in SMALL_OVERRIDES:
+        args += ["--set", item]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "SCI of generated tokens" in out
+    assert "policy validation L1" in out
+    report = json.loads((tmp_path / "run" / "report.json").read_text())
+    teacher, sci, l1 = report["teacher"], report["sci"], report["policy_l1"]
+    # The teacher's two subsets agree better on held-out views, without collapse.
+    assert teacher["after"]["disagreement"] < teacher["before"]["disagreement"]
+    assert teacher["after"]["effective_rank"] > 2
+    # Trained completion is closer to the teacher than an untrained one; so is FiLM-only.
+    assert sci["trained"] < sci["untrained"]
+    assert sci["film_only"] < sci["untrained"]
+    # The policy's held-out L1 falls.
+    assert l1["after"] < l1["before"]
+    for stage in ("look", "teacher", "imagine", "imagine-film-only", "policy"):
+        assert (tmp_path / "run" / stage / "report.json").is_file()
+    assert (tmp_path / "run" / "policy" / "model" / "model.safetensors").is_file()
