@@ -60,7 +60,7 @@ def add_run_arguments(
         help=f"trivially bad baselines run beside them ('none' for none; default "
         f"{default_baselines})",
     )
-    parser.add_argument("--suite", default="ur5e", help="the suite (default ur5e)")
+    parser.add_argument("--suite", default="ur5e", help="ur5e (default) or metaworld")
     parser.add_argument("--tasks", default=None, help="comma-separated tasks (default: all)")
     parser.add_argument("--seeds", type=int, default=3, help="base seeds S (default 3)")
     parser.add_argument("--rollouts", type=int, default=5, help="rollouts per task and seed (5)")

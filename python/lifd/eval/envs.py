@@ -12,7 +12,7 @@ and actions are in the demo store's layout (`lifd.data.schema`), which is the su
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, is_dataclass, replace
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -128,9 +128,9 @@ class EnvSpec:
         view_resolution: (W, H) of the teacher's training views.
         views: training-view names for the teacher (None: every camera of the suite, the
             anchor first).
-        max_steps: step limit (None: the task's default). UR5e only.
+        max_steps: step limit (None: the task's default).
         stop_on_success: end an episode at its first success; False keeps it running to the
-            step limit (the ROI-mask curves), success being "succeeded at some step". UR5e only.
+            step limit (the ROI-mask curves), success being "succeeded at some step".
     """
 
     suite: str = "ur5e"
@@ -175,7 +175,10 @@ class SuiteEvalEnv:
             env = self._with_episode_options(env, spec)
         self.env = env
         self.view_resolution = spec.view_resolution
-        self.max_steps = int(getattr(env, "max_steps", None) or spec.max_steps or 500)
+        limit = getattr(env, "max_steps", None) or getattr(
+            getattr(env, "config", None), "max_steps", None
+        )
+        self.max_steps = int(limit or spec.max_steps or 500)
         space = env.action_space
         self.action_low = np.asarray(space.low, dtype=np.float32)
         self.action_high = np.asarray(space.high, dtype=np.float32)
@@ -184,18 +187,24 @@ class SuiteEvalEnv:
         self._instruction = ""
 
     def _with_episode_options(self, env: Any, spec: EnvSpec) -> Any:  # noqa: ANN401 - a suite's env
-        from lifd.envs.ur5e.env import UR5eTabletopEnv
+        """Rebuild ``env`` with the step limit / stop-on-success of ``spec``.
 
-        if not isinstance(env, UR5eTabletopEnv):
+        Works for environments built as ``type(env)(task, config)`` whose config dataclass has
+        ``max_steps`` and ``terminate_on_success`` (the UR5e and MetaWorld worlds).
+        """
+        cfg = getattr(env, "config", None)
+        names = {f.name for f in fields(cfg)} if is_dataclass(cfg) else set()
+        if not {"max_steps", "terminate_on_success"} <= names:
             raise ConfigError(
-                f"max_steps / stop_on_success=False are supported for the ur5e suite only, not "
-                f"{spec.suite!r}"
+                f"max_steps / stop_on_success=False need an environment whose config has "
+                f"max_steps and terminate_on_success; {spec.suite!r} builds {type(env).__name__}"
             )
-        cfg = replace(
-            env.config, max_steps=spec.max_steps, terminate_on_success=spec.stop_on_success
-        )
+        changes: dict[str, Any] = {"terminate_on_success": spec.stop_on_success}
+        if spec.max_steps is not None:
+            changes["max_steps"] = spec.max_steps
+        new_cfg = replace(cfg, **changes)  # type: ignore[type-var]
         env.close()
-        return UR5eTabletopEnv(self.task, cfg)
+        return type(env)(self.task, new_cfg)
 
     def _observation(self, raw: Any, info: dict[str, Any] | None = None) -> Observation:  # noqa: ANN401
         self.raw_observation = raw
