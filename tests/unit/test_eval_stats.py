@@ -83,3 +83,18 @@ def test_episode_plan_does_not_depend_on_the_other_tasks_or_counts():
         episode_plan(["OM", "OM"], 1, 1)
     with pytest.raises(ConfigError):
         episode_plan(["OM"], 0, 1)
+
+
+def test_env_spec_and_task_names_are_checked_before_any_world_is_built():
+    from lifd.eval.envs import EnvSpec, suite_tasks
+
+    with pytest.raises(ConfigError, match="resolution"):
+        EnvSpec(resolution=(8, 8))
+    with pytest.raises(ConfigError, match="max_steps"):
+        EnvSpec(max_steps=0)
+    assert suite_tasks("ur5e") == ("OM", "SA", "HTR", "LR")
+    assert suite_tasks("ur5e", "lr, om") == ("LR", "OM")
+    with pytest.raises(ConfigError, match="twice"):
+        suite_tasks("ur5e", "OM,om")
+    with pytest.raises(ConfigError, match="suite"):
+        suite_tasks("nowhere")
