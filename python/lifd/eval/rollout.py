@@ -111,6 +111,7 @@ class RolloutResult:
         proprio: (H, P) float32 (when kept).
         actions: (H, A) float32 (when kept).
         instruction: the episode's instruction.
+        extra: anything else (``"video"``: the MP4 written for this episode).
     """
 
     key: EpisodeKey
