@@ -488,21 +488,21 @@ def _run_pool(
     try:
         while todo or pending:
             while todo and len(pending) < 2 * config.workers:
-                job = todo.popleft()
-                pending.append((job, pool.submit(_run_job, job)))
-            job, fut = pending.popleft()
-            try:
-                data = fut.result()
-            except BrokenProcessPool as exc:
-                # Keep what other workers finished before the pool broke, then stop.
-                for _, other in pending:
-                    if other.done() and other.exception() is None:
-                        record(other.result())
-                raise GenerationError(
-                    f"a worker process died (killed or out of memory) while generating "
-                    f"{job.task} demo {job.index}; the {len(store)} episodes committed are "
-                    "intact: run the same command again to resume"
-                ) from exc
-            record(data)
+                pending.append((todo[0], pool.submit(_run_job, todo[0])))
+                todo.popleft()
+            record(pending[0][1].result())
+            pending.popleft()
+    except BrokenProcessPool as exc:
+        # Keep what the workers finished before the pool broke (the pool refuses new jobs and
+        # fails the unfinished ones), then stop.
+        lost = [job for job, fut in pending if not fut.done() or fut.exception() is not None]
+        for _, fut in pending:
+            if fut.done() and fut.exception() is None:
+                record(fut.result())
+        where = f" while generating {lost[0].task} demo {lost[0].index}" if lost else ""
+        raise GenerationError(
+            f"a worker process died (killed or out of memory){where}; the {len(store)} episodes "
+            "committed are intact: run the same command again to resume"
+        ) from exc
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
