@@ -42,7 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lifd.data.schema import SCHEMA_VERSION, DemoMeta, demo_fields, parse_resolution, write_demo
-from lifd.data.store import EpisodeStore
+from lifd.data.store import EpisodeStore, Field
 from lifd.envs.suite import Expert, Suite, SuiteEntry, SuiteEnv, load_suite, suite_entry
 from lifd.errors import ConfigError, LifdError, SchemaMismatchError, StoreIOError
 
@@ -321,7 +321,7 @@ def _resolve(config: GenerateConfig) -> tuple[SuiteEntry, Suite, tuple[str, ...]
     return entry, suite, tasks, views
 
 
-def _open_store(out: Path, fields: list[Any]) -> EpisodeStore:
+def _open_store(out: Path, fields: list[Field]) -> EpisodeStore:
     if not out.exists() or (out.is_dir() and not any(out.iterdir())):
         out.parent.mkdir(parents=True, exist_ok=True)
         return EpisodeStore.create(out, fields)
