@@ -9,6 +9,7 @@ from collections.abc import Sequence
 from lifd import __version__
 from lifd.cli import (
     config_cmd,
+    data_cmd,
     demo,
     diagnose_cmd,
     eval_cmd,
@@ -32,6 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     sci_cmd.register(sub)
     train_cmd.register(sub)
     sim_robot_cmd.register(sub)
+    data_cmd.register(sub)
     eval_cmd.register(sub)
     diagnose_cmd.register(sub)
     return parser
