@@ -17,42 +17,11 @@ def test_help_lists_every_subcommand(capsys):
         assert command in out
 
 
-def test_demo_scores_the_weak_memory_arm_worse(tmp_path, capsys):
-    out_path = tmp_path / "demo.json"
-    assert main(["demo", "--out", str(out_path)]) == 0
-    text = capsys.readouterr().out
-    assert "Stepwise SCI_t" in text
-    assert "Summaries" in text
-    result = json.loads(out_path.read_text())
-    strong, weak = result["arms"]["strong memory"], result["arms"]["weak memory"]
-    assert result["M"] == 16
-    assert result["d"] == 64
-    assert weak["sci"] > strong["sci"] > 0.0
-    assert weak["delta_sci_mask"] > strong["delta_sci_mask"] > 0.0
-    assert strong["t_rec"] is not None
-    assert strong["t_rec"] <= weak["t_rec"]
-
-
-def test_demo_follows_the_preset_and_overrides(tmp_path):
-    out_path = tmp_path / "demo.json"
-    args = ["demo", "--preset", "tiny", "--set", "teacher.num_queries=8", "--out", str(out_path)]
-    assert main(args) == 0
-    assert json.loads(out_path.read_text())["M"] == 8
-
-
 def test_config_show_applies_overrides(capsys):
     assert main(["config", "show", "--preset", "base", "--set", "imagine.dit_depth=3"]) == 0
     shown = yaml.safe_load(capsys.readouterr().out)
     assert shown["imagine"]["dit_depth"] == 3
     assert shown["teacher"]["num_queries"] == 64
-
-
-def test_config_save_then_demo_loads_it(tmp_path):
-    cfg_path = tmp_path / "cfg.yaml"
-    assert main(["config", "save", str(cfg_path), "--set", "teacher.num_queries=4"]) == 0
-    out_path = tmp_path / "demo.json"
-    assert main(["demo", "--config", str(cfg_path), "--out", str(out_path)]) == 0
-    assert json.loads(out_path.read_text())["M"] == 4
 
 
 def test_bad_override_is_a_clear_error_not_a_traceback(capsys):

@@ -1,0 +1,114 @@
+"""``lifd demo --scale smoke`` end to end: every phase runs and the report is whole and consistent.
+
+Slow (a few minutes on two quiet cores): real UR5e demos, the four Staged stages, rollouts of the
+trained policy, the expert and both baselines. Whether the policy succeeds is not asserted here
+(two demos and a few optimiser steps cannot teach it); the default scale measures that.
+"""
+
+import json
+import math
+
+import pytest
+
+from lifd.cli.main import main
+from lifd.demo import SCALES
+
+pytestmark = pytest.mark.slow
+
+METHODS = ("lifd", "expert", "hold", "random")
+
+
+def _finite(x):
+    return isinstance(x, int | float) and math.isfinite(x)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "run"
+    code = main(["demo", "--scale", "smoke", "--out", str(out), "--no-progress", "--workers", "1"])
+    assert code == 0
+    return out
+
+
+def test_report_folder_holds_markdown_json_and_plots(run, capsys):
+    for name in ("report.md", "report.json", "phases.json", "eval/rollouts.json"):
+        assert (run / name).is_file(), name
+    assert (run / "plots" / "success.png").stat().st_size > 0
+    assert (run / "model" / "model.safetensors").is_file()
+    text = (run / "report.md").read_text()
+    assert "smoke scale" in text
+    for method in METHODS:
+        assert method in text
+
+
+def test_report_states_its_scale_and_time(run):
+    report = json.loads((run / "report.json").read_text())
+    scale = SCALES["smoke"]
+    assert report["scale"]["demos"] == scale.demos
+    assert report["results"]["data"]["episodes"] == scale.demos
+    assert report["seconds"]["total"] > 0
+    phases = ("data", "prepare", "look", "teacher", "imagine", "policy", "model", "eval")
+    for phase in phases:
+        assert report["seconds"][phase] >= 0
+    assert sum(report["seconds"][p] for p in phases) <= report["seconds"]["total"] + 1
+
+
+def test_rollout_numbers_are_finite_and_consistent(run):
+    summary = json.loads((run / "eval" / "rollouts.json").read_text())
+    scale = SCALES["smoke"]
+    per_method = scale.seeds * scale.rollouts
+    rollouts = summary["rollouts"]
+    clean = [r for r in rollouts if not r["perturbation"]["occlusion"]]
+    for method in METHODS:
+        mine = [r for r in clean if r["method"] == method]
+        assert len(mine) == per_method
+        assert all(1 <= r["steps"] <= scale.max_steps for r in mine)
+    # Matched episodes: every method met the same reset seeds.
+    seeds = {m: sorted(r["episode_seed"] for r in clean if r["method"] == m) for m in METHODS}
+    assert len({tuple(v) for v in seeds.values()}) == 1
+    occluded = [r for r in rollouts if r["perturbation"]["occlusion"]]
+    assert len(occluded) == per_method
+    assert {r["method"] for r in occluded} == {"lifd"}
+    for group in summary["groups"]:
+        mine = [
+            r
+            for r in rollouts
+            if r["method"] == group["method"]
+            and r["perturbation"]["occlusion"] == group["perturbation"]["occlusion"]
+        ]
+        rate = sum(r["success"] for r in mine) / len(mine)
+        assert group["average"]["success"]["mean"] == pytest.approx(rate)
+    lifd = [r for r in rollouts if r["method"] == "lifd"]
+    for r in lifd:  # the trained policy exposes Ŝ_t, so every step has SCI_t
+        assert len(r["stepwise_sci"]) == r["steps"]
+        assert all(_finite(v) and -1e-6 <= v <= 2 + 1e-6 for v in r["stepwise_sci"])
+    for r in rollouts:
+        if r["method"] != "lifd":
+            assert r["sci"] is None
+            assert r["stepwise_sci"] is None
+
+
+def test_verdict_matches_the_rollouts(run):
+    report = json.loads((run / "report.json").read_text())
+    rollouts = json.loads((run / "eval" / "rollouts.json").read_text())["rollouts"]
+
+    def rate(method):
+        mine = [r for r in rollouts if r["method"] == method and not r["perturbation"]["occlusion"]]
+        return sum(r["success"] for r in mine) / len(mine)
+
+    verdict = report["verdict"]
+    assert verdict["policy_success"] == pytest.approx(rate("lifd"))
+    assert verdict["best_trivial_baseline"] == pytest.approx(max(rate("hold"), rate("random")))
+    for stage in ("look", "policy"):
+        for when in ("before", "after"):
+            values = report["results"][stage][when]
+            assert all(_finite(v) for v in values.values() if v is not None)
+
+
+def test_rerun_into_the_same_folder_skips_every_phase(run, capsys):
+    before = (run / "model" / "model.safetensors").stat().st_mtime_ns
+    assert main(["demo", "--scale", "smoke", "--out", str(run), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("done before, skipped") == 8
+    assert str(run) in out
+    assert (run / "model" / "model.safetensors").stat().st_mtime_ns == before
