@@ -6,7 +6,9 @@ An episode is layout ``seed`` (`MetaWorldEnv.reset`), run until the benchmark's 
     python -m lifd.envs.metaworld.reliability --seeds 10 [--tasks reach-v3 push-v3] [--json out]
 
 It prints one line per task (successes, rate, mean steps to success) and the tasks under
-`lifd.envs.metaworld.tasks.RELIABLE_EXPERT_RATE`.
+`lifd.envs.metaworld.tasks.RELIABLE_EXPERT_RATE`. The 50-seed result (all 50 tasks, seeds
+0-49; 2 vCPU shared with other jobs, about 40-270 s per task for 40 seeds) is recorded at
+`lifd.envs.metaworld.tasks.UNRELIABLE_EXPERTS`.
 """
 
 from __future__ import annotations

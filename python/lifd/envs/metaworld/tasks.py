@@ -131,19 +131,18 @@ UNRELIABLE_EXPERTS: dict[str, float] = {
 }
 """Tasks whose packaged expert succeeds less than :data:`RELIABLE_EXPERT_RATE` of the time.
 
-Measured here (metaworld 3.1.1 on mujoco 3.17.0, layouts ``MetaWorldEnv.reset(seed=k)``, an
-episode succeeds at the benchmark's first ``success`` within 500 steps) with
-``python -m lifd.envs.metaworld.reliability``: every task on seeds 0-9 (489 of 500 episodes,
-0.978; 43 tasks 10/10), then seeds 10-49 for the ten tasks that failed once or that an earlier
-study on mujoco 3.3 found borderline. Over seeds 0-49: peg-insert-side 41/50, shelf-place
-41/50, soccer 43/50 (these three); stick-pull 45/50, hand-insert 46/50, sweep-into 46/50,
-door-open 48/50, box-close 48/50, basketball 50/50, push-back 50/50. So 47 of the 50 experts
-are reliable. Demo generation may still use the three (failed episodes are retried with the
-next seed) but should say so; :func:`reliable_tasks` leaves them out.
+Measured here (metaworld 3.1.1 on mujoco 3.17.0, layouts ``MetaWorldEnv.reset(seed=k)`` for
+k = 0..49, an episode succeeds at the benchmark's first ``success`` within 500 steps) with
+``python -m lifd.envs.metaworld.reliability``: 2454 of 2500 episodes (0.982), 41 tasks 50/50.
+Below 90 %: peg-insert-side 41/50, shelf-place 41/50, soccer 43/50 (these three). Borderline:
+stick-pull 45/50, disassemble, hand-insert and sweep-into 46/50; box-close and door-open 48/50.
+So 47 of the 50 experts are reliable. Demo generation may still use the three (failed episodes
+are retried with the next seed) but should say so; :func:`reliable_tasks` leaves them out.
 """
 
 BORDERLINE_EXPERTS: dict[str, float] = {
     "stick-pull-v3": 0.90,
+    "disassemble-v3": 0.92,
     "hand-insert-v3": 0.92,
     "sweep-into-v3": 0.92,
 }
