@@ -7,6 +7,7 @@ from numpy.typing import NDArray
 
 __all__ = [
     "EpisodeStore",
+    "RobotLoop",
     "__version__",
     "linear_sum_assignment",
     "mask_summary",
@@ -15,6 +16,7 @@ __all__ = [
     "task_mean",
     "ur5e_forward",
     "ur5e_inverse_nearest",
+    "ur5e_resolve_target",
 ]
 
 __version__: str
@@ -80,3 +82,53 @@ class EpisodeStore:
 
 def ur5e_forward(q: Sequence[float]) -> list[float]: ...
 def ur5e_inverse_nearest(pose: Sequence[float], q_current: Sequence[float]) -> list[float]: ...
+def ur5e_resolve_target(
+    target: Sequence[float],
+    frame: str,
+    q_seed: Sequence[float],
+    tcp_offset: Sequence[float],
+    position_min: Sequence[float],
+    position_max: Sequence[float],
+    workspace_min: Sequence[float],
+    workspace_max: Sequence[float],
+) -> list[float]: ...
+
+@final
+class RobotLoop:
+    def __new__(
+        cls,
+        host: str,
+        frequency: float,
+        position_min: Sequence[float],
+        position_max: Sequence[float],
+        velocity: Sequence[float],
+        acceleration: Sequence[float],
+        jerk: Sequence[float],
+        workspace_min: Sequence[float],
+        workspace_max: Sequence[float],
+        *,
+        rtde_port: int = 30004,
+        script_port: int = 30003,
+        dashboard_port: int = 29999,
+        command_timeout: float = 1.0,
+        lookahead: float = 0.1,
+        gain: float = 300.0,
+        stop_deceleration: float = 4.0,
+        register_base: int = 24,
+        watchdog_hz: float = 10.0,
+        connect_timeout: float = 3.0,
+    ) -> RobotLoop: ...
+    def servo(self, target: Sequence[float], duration: float, frame: str = "tcp") -> None: ...
+    def schedule_waypoint(self, target: Sequence[float], t: float, frame: str = "tcp") -> None: ...
+    def stop_motion(self) -> None: ...
+    def resolve(self, target: Sequence[float], frame: str = "tcp") -> list[float]: ...
+    def state(self) -> dict[str, list[float]]: ...
+    def mode(self) -> str: ...
+    def history(self, n: int) -> dict[str, list[float]]: ...
+    def stats(self) -> dict[str, float]: ...
+    def fault(self) -> str | None: ...
+    def now(self) -> float: ...
+    def tcp_offset(self) -> list[float]: ...
+    def rearm(self, timeout: float = 5.0) -> None: ...
+    def close(self) -> None: ...
+    def closed(self) -> bool: ...

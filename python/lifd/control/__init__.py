@@ -1,5 +1,7 @@
-"""Robot control: the RTDE wire format and the simulated UR5e controller that speaks it.
+"""Robot control: the real-time UR5e controller, the RTDE wire format and the simulated UR5e.
 
+* `robot`: `UR5eController` / `ControlLimits`, the Python handle on the Rust real-time loop
+  (``lifd._core.RobotLoop``: RTDE session, our ``lifd_servo`` program, jerk-limited streaming).
 * `rtde_wire`: a pure-Python RTDE codec (framing, payloads, field types, recipes and the
   controller's variable table), independent of the Rust codec in ``lifd._core`` so that the
   two implementations check each other.

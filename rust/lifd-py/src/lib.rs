@@ -8,6 +8,7 @@
 mod buffer;
 mod control;
 mod errors;
+mod robot;
 mod sci;
 
 use pyo3::prelude::*;
@@ -19,5 +20,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     sci::register(m)?;
     buffer::register(m)?;
     control::register(m)?;
+    robot::register(m)?;
     Ok(())
 }
