@@ -51,8 +51,10 @@ paper    200     25900   25.0            15.5            1.14
 =======  ======  ======  ==============  ==============  =======
 
 (smoke and CI: the 4 UR5e families x 2 and x 10 demos at 112 px; paper: 4 x 50 at 224 px; all
-with the 7 views every 5th step.) On this loaded machine wall time was about 10x the CPU time
-(a 2-demo OM run at 48 px took 29 s).
+with the 7 views every 5th step.) Checked end to end: ``lifd data generate --tasks
+OM,SA,HTR,LR --demos 2 --resolution 112 --workers 2`` wrote the smoke set (8 demos, 1028
+steps, 19 MB) in 71 CPU s (parent and workers, imports and scene compiles included) and 3.8 min
+of wall time at load 10.
 
 Run ``python benches/python/bench_render.py`` (``--frames 20`` per configuration, about 2-5 min
 on a loaded 2-core machine); ``--help`` lists the options. The numbers printed depend on the
