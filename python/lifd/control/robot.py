@@ -286,6 +286,9 @@ class UR5eController:
         register_base: first RTDE register of the lifd_servo protocol (24..47 by default).
         watchdog_hz: the program stops when the loop writes nothing for 1 / watchdog_hz s.
         connect_timeout: bound on connecting and on each handshake step [s].
+        silence_hold, silence_fault: stream gaps [periods] after which the loop holds (1.5)
+            and faults (3); raise the fault threshold only for a simulator on an overloaded
+            machine.
 
     The connection opens in the constructor (or `__enter__`); `close` is idempotent.
 
@@ -310,6 +313,8 @@ class UR5eController:
         register_base: int = 24,
         watchdog_hz: float = 10.0,
         connect_timeout: float = 3.0,
+        silence_hold: float = 1.5,
+        silence_fault: float = 3.0,
     ) -> None:
         self.limits = limits or ControlLimits()
         self.frequency = float(frequency)
@@ -333,6 +338,8 @@ class UR5eController:
             register_base=register_base,
             watchdog_hz=watchdog_hz,
             connect_timeout=connect_timeout,
+            silence_hold=silence_hold,
+            silence_fault=silence_fault,
         )
 
     @property

@@ -52,7 +52,8 @@ impl PyRobotLoop {
         host, frequency, position_min, position_max, velocity, acceleration, jerk,
         workspace_min, workspace_max, *, rtde_port = 30004, script_port = 30003,
         dashboard_port = 29999, command_timeout = 1.0, lookahead = 0.1, gain = 300.0,
-        stop_deceleration = 4.0, register_base = 24, watchdog_hz = 10.0, connect_timeout = 3.0
+        stop_deceleration = 4.0, register_base = 24, watchdog_hz = 10.0, connect_timeout = 3.0,
+        silence_hold = 1.5, silence_fault = 3.0
     ))]
     #[allow(clippy::too_many_arguments)]
     fn new(
@@ -76,6 +77,8 @@ impl PyRobotLoop {
         register_base: u8,
         watchdog_hz: f64,
         connect_timeout: f64,
+        silence_hold: f64,
+        silence_fault: f64,
     ) -> PyResult<Self> {
         let cfg = LoopConfig {
             host,
@@ -104,6 +107,8 @@ impl PyRobotLoop {
                 max_speed: 20.0,
             },
             connect_timeout,
+            silence_hold,
+            silence_fault,
         };
         raise(cfg.validate())?;
         let now: f64 = py.import("time")?.call_method0("monotonic")?.extract()?;

@@ -73,6 +73,11 @@ pub struct LoopConfig {
     pub script: ScriptConfig,
     /// Bound on connecting and on every handshake reply [s].
     pub connect_timeout: f64,
+    /// Stream gap that makes the loop hold, in periods (1.5).
+    pub silence_hold: f64,
+    /// Stream gap that faults the loop, in periods (3; raise it only for a simulator on an
+    /// overloaded machine).
+    pub silence_fault: f64,
 }
 
 impl LoopConfig {
@@ -94,6 +99,8 @@ impl LoopConfig {
             stop_deceleration: 4.0,
             script: ScriptConfig::default(),
             connect_timeout: 3.0,
+            silence_hold: 1.5,
+            silence_fault: 3.0,
         }
     }
 
@@ -118,6 +125,18 @@ impl LoopConfig {
                     "{name} must be in [{lo}, {hi}], got {v}"
                 )));
             }
+        }
+        let (hold, fault) = (self.silence_hold, self.silence_fault);
+        if !(hold.is_finite()
+            && fault.is_finite()
+            && 1.0 <= hold
+            && hold < fault
+            && fault <= 1000.0)
+        {
+            return Err(Error::InvalidArgument(format!(
+                "silence thresholds need 1 <= silence_hold < silence_fault <= 1000 periods, got \
+                 {hold} and {fault}"
+            )));
         }
         if self.command_timeout.is_nan() || self.command_timeout <= 0.0 {
             return Err(Error::InvalidArgument(format!(
@@ -260,6 +279,8 @@ impl RobotLoop {
             lookahead: cfg.lookahead,
             gain: cfg.gain,
             stop_deceleration: cfg.stop_deceleration,
+            silence_hold: cfg.silence_hold,
+            silence_fault: cfg.silence_fault,
         };
         let core = Core::new(core_cfg, &first, seq)?;
         let record = thread::record(&first, &core, seq);

@@ -87,7 +87,7 @@ pub enum Fault {
         /// The script state register.
         code: i32,
     },
-    /// No output package for three periods.
+    /// No output package for `silence_fault` periods (3 by default).
     StreamSilent {
         /// The gap since the last package [s].
         gap: f64,
@@ -128,7 +128,7 @@ impl fmt::Display for Fault {
             ),
             Self::StreamSilent { gap } => write!(
                 f,
-                "RTDE stream silent for {:.1} ms (3 periods); the arm was stopped",
+                "RTDE stream silent for {:.1} ms; the arm was stopped",
                 gap * 1e3
             ),
             Self::Workspace { position: p } => write!(
@@ -149,7 +149,7 @@ pub enum LoopMode {
     Running,
     /// Braking to rest and holding (command watchdog or a stop command).
     Braking,
-    /// The stream has a gap of more than 1.5 periods: holding the last command.
+    /// The stream has a gap of `silence_hold` periods or more: holding the last command.
     Hold,
     /// Faulted: stopped until re-armed.
     Fault,
@@ -209,6 +209,10 @@ pub struct CoreConfig {
     pub gain: f64,
     /// Deceleration of stops the controller performs [rad/s²].
     pub stop_deceleration: f64,
+    /// Stream gap that makes the loop hold, in periods (SPEC: 1.5).
+    pub silence_hold: f64,
+    /// Stream gap that faults the loop, in periods (SPEC: 3).
+    pub silence_fault: f64,
 }
 
 /// The loop's state between ticks.
@@ -297,15 +301,18 @@ impl Core {
         self.fault.is_some() || (self.mode == LoopMode::ShuttingDown && self.streamer.is_settled())
     }
 
-    /// The host time by which the next package is due before the loop acts on silence: 1.5
-    /// periods after the last package (hold), then 3 (fault), then once per period (the
+    /// The host time by which the next package is due before the loop acts on silence:
+    /// `silence_hold` periods after the last package (1.5 by default: hold), then
+    /// `silence_fault` (3: fault), then once per period (the
     /// hold or stop is re-sent so the controller's watchdog keeps seeing the sequence move).
     #[must_use]
     pub fn deadline(&self) -> f64 {
         let dt = self.cfg.dt;
         match (self.mode, self.fault) {
-            (LoopMode::Hold, None) => self.last_host + 3.0 * dt,
-            (_, None) if self.last_resend <= self.last_host => self.last_host + 1.5 * dt,
+            (LoopMode::Hold, None) => self.last_host + self.cfg.silence_fault * dt,
+            (_, None) if self.last_resend <= self.last_host => {
+                self.last_host + self.cfg.silence_hold * dt
+            }
             _ => self.last_resend.max(self.last_host) + dt,
         }
     }
@@ -359,10 +366,10 @@ impl Core {
     pub fn on_silence(&mut self, now: f64) -> Option<Registers> {
         let dt = self.cfg.dt;
         let gap = now - self.last_host;
-        if gap < 1.5 * dt {
+        if gap < self.cfg.silence_hold * dt {
             return None;
         }
-        if self.fault.is_none() && gap >= 3.0 * dt {
+        if self.fault.is_none() && gap >= self.cfg.silence_fault * dt {
             self.counters.last_fault_gap = gap;
             self.enter_fault(Fault::StreamSilent { gap });
         } else if self.fault.is_none() && self.mode != LoopMode::Hold {

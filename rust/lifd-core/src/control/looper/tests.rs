@@ -22,6 +22,8 @@ fn config() -> CoreConfig {
         lookahead: 0.1,
         gain: 300.0,
         stop_deceleration: 4.0,
+        silence_hold: 1.5,
+        silence_fault: 3.0,
     }
 }
 
