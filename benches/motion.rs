@@ -39,8 +39,8 @@ fn table(
     writeln!(out, "{title}")?;
     writeln!(
         out,
-        "{:<34}{:>12}{:>12}{:>11}  {}",
-        "", "DP interp", "lifd", "ratio", "target"
+        "{:<34}{:>12}{:>12}{:>11}  target",
+        "", "DP interp", "lifd", "ratio"
     )?;
     let (jerk_t, acc_t, dev_t) = if targets {
         ("DP / lifd >= 10", "DP / lifd >= 10", "lifd / DP <= 2")
