@@ -43,6 +43,7 @@ from lifd.errors import ConfigError
 __all__ = [
     "DEMO_TASKS",
     "SCALES",
+    "DemoEnv",
     "DemoPolicy",
     "DemoResult",
     "DemoScale",
@@ -295,6 +296,31 @@ class DemoPolicy:
         return _RelativePolicy(policy) if self.relative else policy
 
 
+@dataclass(frozen=True)
+class DemoEnv:
+    """`lifd.eval.envs.EnvSpec` with the demo's step limit in MetaWorld too (picklable).
+
+    Attributes:
+        spec: the environment recipe (UR5e takes ``max_steps`` itself).
+        max_steps: the MetaWorld step limit (the benchmark's own is 500).
+    """
+
+    spec: Any
+    max_steps: int
+
+    def make(self, task: str) -> Any:  # noqa: ANN401 - a lifd.eval.envs.SuiteEvalEnv
+        """A fresh environment for ``task``."""
+        env = self.spec.make(task)
+        if self.spec.suite == "metaworld":
+            from lifd.envs.metaworld.env import MetaWorldEnv
+
+            old = env.env
+            env.env = MetaWorldEnv(env.task, replace(old.config, max_steps=self.max_steps))
+            old.close()
+            env.max_steps = self.max_steps
+        return env
+
+
 # --------------------------------------------------------------------------------------------
 # Phases.
 # --------------------------------------------------------------------------------------------
@@ -537,12 +563,13 @@ def phase_eval(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
 
     del cfg
     size = s.config.encoder.image_size
-    env = EnvSpec(
+    spec = EnvSpec(
         suite=s.suite,
         resolution=(size, size),
         view_resolution=(size, size),
         max_steps=s.scale.max_steps if s.suite == "ur5e" else None,
     )
+    env = DemoEnv(spec, s.scale.max_steps)
     model = str(s.out / "model")
     lifd = DemoPolicy(model, s.scale.scene_steps, s.relative, s.language)
     common: dict[str, Any] = {
