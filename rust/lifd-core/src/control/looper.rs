@@ -483,6 +483,13 @@ impl RobotLoop {
             return Err(Error::State("the robot connection is closed".into()));
         }
         let deadline = Instant::now() + Duration::from_secs_f64(timeout.clamp(0.1, 60.0));
+        // Judge by packages that left the controller after this call (a stop cleared a moment
+        // ago shows in the next ones).
+        let ticks = lock(&self.shared.state).core.counters.ticks;
+        let fresh = Instant::now() + Duration::from_millis(500);
+        while lock(&self.shared.state).core.counters.ticks < ticks + 2 && Instant::now() < fresh {
+            std::thread::sleep(Duration::from_millis(1));
+        }
         let (fault, obs, error) = {
             let st = lock(&self.shared.state);
             (st.core.fault(), st.last_obs, st.error.clone())
