@@ -236,7 +236,7 @@ def _field(obj: Any, name: str) -> Any:
 def run_lifd(seconds: float, frequency: float, spin: bool) -> dict[str, Any]:
     """Our loop; returns its window and its own stats, or ``available: False``."""
     try:
-        from lifd.control.robot import ControlLimits, UR5eController
+        from lifd.control.robot import ControlLimits, RobotError, UR5eController
     except ImportError as e:
         return {"available": False, "why": f"lifd.control.robot: {e}"}
     import rtde_receive
@@ -250,13 +250,17 @@ def run_lifd(seconds: float, frequency: float, spin: bool) -> dict[str, Any]:
         return {"available": False, "why": f"lifd._core: {e}"}
     with robot:
         stream = PolicyStream(pose0, time.monotonic())
+        fault = None
         with _gil_spinner(spin):
             begin = time.monotonic()
             end = begin + seconds
-            while (now := time.monotonic()) < end:
-                for t, pose in stream.chunk(now):
-                    robot.schedule_waypoint(pose, t, frame="tcp")
-                time.sleep(max(0.0, now + STEPS_PER_INFERENCE * POLICY_DT - time.monotonic()))
+            try:
+                while (now := time.monotonic()) < end:
+                    for t, pose in stream.chunk(now):
+                        robot.schedule_waypoint(pose, t, frame="tcp")
+                    time.sleep(max(0.0, now + STEPS_PER_INFERENCE * POLICY_DT - time.monotonic()))
+            except RobotError as e:  # a fault the loop declared (e.g. the stream went silent)
+                fault = f"after {time.monotonic() - begin:.1f} s: {e}"
             finish = time.monotonic()
         stats = robot.stats()
     names = (
@@ -274,6 +278,7 @@ def run_lifd(seconds: float, frequency: float, spin: bool) -> dict[str, Any]:
         "available": True,
         "window": [begin, finish],
         "client": {n: _field(stats, n) for n in names},
+        "fault": fault,
     }
 
 
@@ -302,12 +307,16 @@ def _sim_command() -> list[str]:
 
 
 @contextmanager
-def simulator(json_path: Path, timeout: float, lines: list[str]) -> Iterator[None]:
+def simulator(
+    json_path: Path, timeout: float, lines: list[str], rt_priority: int = 0
+) -> Iterator[None]:
     """``lifd sim-robot`` at 500 Hz with timing on; stopped with SIGTERM (which writes the JSON).
 
     Its output after start-up is collected in ``lines`` (the tick timing JSON comes last).
     """
     cmd = [*_sim_command(), "--frequency", "500", "--timing", "--timing-json", str(json_path)]
+    if rt_priority:
+        cmd += ["--rt-priority", str(rt_priority)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     assert proc.stdout is not None
     deadline = time.monotonic() + timeout
@@ -407,7 +416,8 @@ def table(
         f"{' '.join(f'{x:.2f}' for x in info['loadavg_after'])}",
         f"load: {'a GIL-spinning thread in the loop process, ' if args.spin else ''}"
         f"{'a busy process; ' if args.busy else ''}{args.seconds:g} s per case; simulator "
-        "UR5e e-Series at 500 Hz",
+        "UR5e e-Series at 500 Hz"
+        + (f", tick thread SCHED_FIFO {args.sim_rt_priority}" if args.sim_rt_priority else ""),
         "",
         "".ljust(width) + "".join(n.rjust(14) for n in names),
     ]
@@ -428,6 +438,8 @@ def table(
             lines.append(f"{n}: not available yet ({results[n].get('why', '')})")
         elif results[n].get("sim") is None:
             lines.append(f"{n}: the simulator saw no commands in the case's window")
+        if results[n].get("fault"):
+            lines.append(f"{n}: the loop faulted {results[n]['fault']}")
     ticks = info.get("sim_ticks")
     if ticks and "interval_max" in ticks:
         lines.append(
@@ -464,6 +476,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-spin", dest="spin", action="store_false", help="no GIL-spinning thread")
     p.add_argument("--no-busy", dest="busy", action="store_false", help="no busy process")
     p.add_argument("--sim-timeout", type=float, default=180.0, help="simulator start-up limit [s]")
+    p.add_argument(
+        "--sim-rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run the simulator's tick thread SCHED_FIFO at N (its --rt-priority; default off)",
+    )
     p.add_argument("--json", type=Path, help="also write the results here")
     p.add_argument("--child", choices=list(CASES), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -481,7 +500,8 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         json_path = Path(tmp) / "sim_timing.json"
         sim_lines: list[str] = []
-        with simulator(json_path, args.sim_timeout, sim_lines), busy_process(args.busy):
+        sim = simulator(json_path, args.sim_timeout, sim_lines, args.sim_rt_priority)
+        with sim, busy_process(args.busy):
             for name in cases:
                 print(f"running {name} for {args.seconds:g} s ...", file=sys.stderr, flush=True)
                 results[name] = run_case(name, args.seconds, args.spin)
