@@ -49,6 +49,7 @@ __all__ = [
     "DemoScale",
     "DemoSettings",
     "canonical_rotvec",
+    "gripper_levels",
     "relative_actions",
     "run_demo",
 ]
@@ -239,11 +240,38 @@ def relative_actions(
     return p, a
 
 
-class _RelativePolicy:
-    """A policy trained on :func:`relative_actions`, acting in the environment's absolute units."""
+def gripper_levels(actions: npt.NDArray[np.float32], most: int = 4) -> tuple[float, ...]:
+    """The distinct gripper commands of the demos (the last action component), if few.
 
-    def __init__(self, inner: Any) -> None:  # noqa: ANN401 - a lifd.do.agent.LifdPolicy
+    The scripted experts only open or close (UR5e: 0 or the open width, 0.647), so the policy's
+    gripper output is snapped to the nearest demonstrated command (see :class:`_DemoActions`).
+
+    Args:
+        actions: (T, A) demo actions.
+        most: more distinct values (rounded to 1e-3) than this mean a continuous gripper.
+
+    Returns:
+        The sorted values, or ``()`` for a continuous gripper.
+    """
+    values = np.unique(np.round(np.asarray(actions, dtype=np.float64)[:, -1], 3))
+    return tuple(float(v) for v in values) if len(values) <= most else ()
+
+
+class _DemoActions:
+    """The trained policy acting in the environment's units.
+
+    With ``relative`` (UR5e, :func:`relative_actions`): the rotation vector it sees is made
+    canonical and the current TCP position is added to its position output. With ``levels``:
+    its gripper output is snapped to the nearest demonstrated command; a gripper half-way
+    between open and closed is a state the demos never show, and the policy, which reads the
+    gripper's opening in its proprioception, takes it for "holding the block" (we measured
+    this: an unsnapped first command of 0.52 for 0.647 made it close at once and lift).
+    """
+
+    def __init__(self, inner: Any, relative: bool, levels: tuple[float, ...]) -> None:  # noqa: ANN401
         self.inner = inner
+        self.relative = relative
+        self.levels = np.asarray(levels, dtype=np.float32)
 
     @property
     def diagnostics(self) -> Any:  # noqa: ANN401 - the inner policy's PolicyDiagnostics
@@ -259,11 +287,15 @@ class _RelativePolicy:
         self.inner.zero_memory()
 
     def act(self, observation: Mapping[str, Any]) -> npt.NDArray[np.float32]:
-        """(7,) absolute TCP target: the predicted step plus the current TCP position."""
+        """(A,) the action in the environment's units (UR5e: absolute TCP target)."""
         proprio = np.asarray(observation["proprio"], dtype=np.float32).copy()
-        proprio[_ROT] = canonical_rotvec(proprio[_ROT])
+        if self.relative:
+            proprio[_ROT] = canonical_rotvec(proprio[_ROT])
         action = np.array(self.inner.act({**observation, "proprio": proprio}), dtype=np.float32)
-        action[:3] += proprio[_TCP]
+        if self.relative:
+            action[:3] += proprio[_TCP]
+        if self.levels.size:
+            action[-1] = self.levels[int(np.argmin(np.abs(self.levels - action[-1])))]
         return action
 
 
@@ -274,12 +306,15 @@ class DemoPolicy:
     Attributes:
         model: the model folder.
         steps: J of the Imagine sampler.
-        relative: wrap it for :func:`relative_actions`.
+        relative: it was trained on :func:`relative_actions`.
+        levels: gripper commands to snap to (:func:`gripper_levels`; empty: none).
+        language: the sentence encoder it was trained with.
     """
 
     model: str
     steps: int
     relative: bool
+    levels: tuple[float, ...] = ()
     language: str = "minilm"
 
     def __call__(self, env: object) -> Any:  # noqa: ANN401 - a lifd.eval.policies.Policy
@@ -293,7 +328,7 @@ class DemoPolicy:
         backend: Any = self.language
         language = LanguageEncoder(model.config.policy, backend=backend)
         policy = LifdPolicy(model, steps=self.steps, language=language, seed=0)
-        return _RelativePolicy(policy) if self.relative else policy
+        return _DemoActions(policy, self.relative, self.levels)
 
 
 @dataclass(frozen=True)
@@ -571,7 +606,12 @@ def phase_eval(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
     )
     env = DemoEnv(spec, s.scale.max_steps)
     model = str(s.out / "model")
-    lifd = DemoPolicy(model, s.scale.scene_steps, s.relative, s.language)
+    from lifd.data.store import EpisodeStore
+
+    with EpisodeStore.open(s.out / "train-demos") as store:
+        actions = np.concatenate([store.read(i, "action") for i in range(len(store))])
+    levels = gripper_levels(actions)
+    lifd = DemoPolicy(model, s.scale.scene_steps, s.relative, levels, s.language)
     common: dict[str, Any] = {
         "env": env,
         "seeds": s.scale.seeds,

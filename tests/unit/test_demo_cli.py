@@ -11,9 +11,10 @@ from lifd.cli.main import build_parser, main
 from lifd.demo import (
     SCALES,
     DemoSettings,
+    _DemoActions,
     _Phases,
-    _RelativePolicy,
     canonical_rotvec,
+    gripper_levels,
     relative_actions,
 )
 from lifd.errors import ConfigError
@@ -151,7 +152,7 @@ class _Fixed:
 
 def test_relative_policy_acts_in_absolute_units():
     inner = _Fixed()
-    policy = _RelativePolicy(inner)
+    policy = _DemoActions(inner, relative=True, levels=())
     proprio = np.zeros(13, np.float32)
     proprio[6:9] = (-0.5, 0.1, 0.3)
     proprio[9:12] = -np.array([2.18, 2.262, 0.0]) * (2 * np.pi - 3.1414) / 3.1414
@@ -160,6 +161,18 @@ def test_relative_policy_acts_in_absolute_units():
     np.testing.assert_allclose(action[3:], [2.0, 2.0, 0.0, 0.5])
     assert inner.seen["proprio"][9] + inner.seen["proprio"][10] > 0  # canonical rotation seen
     assert policy.diagnostics is inner.diagnostics
+
+
+def test_gripper_is_snapped_to_the_demonstrated_commands():
+    demo = np.zeros((6, 7), np.float32)
+    demo[::2, 6] = 0.647
+    assert gripper_levels(demo) == pytest.approx((0.0, 0.647))
+    continuous = np.linspace(0, 1, 50, dtype=np.float32)[:, None].repeat(7, 1)
+    assert gripper_levels(continuous) == ()
+    policy = _DemoActions(_Fixed(), relative=False, levels=(0.0, 0.647))
+    action = policy.act({"rgb": np.zeros((4, 4, 3), np.uint8), "proprio": np.zeros(13)})
+    assert action[6] == pytest.approx(0.647)  # 0.5 is nearer the open command
+    np.testing.assert_allclose(action[:3], [0.01, -0.02, 0.0])  # not relative: untouched
 
 
 def test_phases_skip_what_is_done_and_remember_it_on_disk(tmp_path):
