@@ -16,10 +16,20 @@ again into the same folder (the training stages also resume mid-way from their c
    and the policy again under one level of random square occlusion (``eval/``);
 6. ``report``: ``report.md``, ``report.json`` and ``plots/*.png``.
 
-Why the policy predicts a relative position (what we measured is in the report's notes): the
-demos' actions are absolute TCP targets, whose per-dimension spread over a dataset is ~10 cm
-while one control step moves at most 3 cm; on normalised targets the same L1 error is then
-several times larger in metres than for a step relative to where the tool is now.
+Why the policy predicts a relative position: the demos' actions are absolute TCP targets, whose
+per-dimension spread over a dataset is ~10 cm while one control step moves at most 3 cm; on
+normalised targets the same L1 error is then several times larger in metres than for a step
+relative to where the tool is now. Its gripper output is snapped to the demonstrated commands
+(:func:`gripper_levels`).
+
+What we measured at the default scale (OM, 60 demos, 2 loaded cores, December 2026): the
+trained policy does not yet succeed closed-loop. Teacher-forced on demo frames its gripper and
+height commands follow the expert's, but its horizontal step toward the block is close to the
+dataset's mean direction whatever the image shows (demo 55: predicted (-1.2, 1.6) cm against
+the expert's (-1.1, -0.2) cm), so the grasp misses: the scene tokens ``Ŝ_t`` of this CPU-scale
+encoder, teacher and Imagine carry too little of where the bowl is for the policy to use.
+Unsnapped, a first gripper command of 0.52 (for 0.647) read back as "holding" and made it close
+at once. The report states each run's numbers beside the baselines.
 """
 
 from __future__ import annotations
