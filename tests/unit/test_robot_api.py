@@ -120,3 +120,77 @@ def test_bad_controller_parameters_fail_before_connecting(kwargs, match):
     # The port is closed: a connection attempt would raise RobotConnectionError instead.
     with pytest.raises(InvalidInputError, match=match):
         UR5eController("127.0.0.1", rtde_port=_closed_port(), **kwargs)
+
+
+@pytest.mark.parametrize("bad", [0, 100, -1, 1.5, "10", True, 50.0])
+def test_bad_rt_priority_raises_a_clear_error(bad):
+    with pytest.raises(ConfigError, match="rt_priority must be an int SCHED_FIFO priority"):
+        ControlLimits(rt_priority=bad)
+
+
+def test_rt_priority_is_kept_as_a_plain_int():
+    assert ControlLimits().rt_priority is None
+    for p in (1, 99, np.int64(40)):
+        lim = ControlLimits(rt_priority=p)
+        assert lim.rt_priority == int(p)
+        assert type(lim.rt_priority) is int
+
+
+@pytest.mark.parametrize("bad", [0, 100])
+def test_native_loop_checks_rt_priority_before_connecting(bad):
+    # Bypasses the Python check: the Rust validation must refuse it (not a connection error).
+    lim = ControlLimits().as_arrays()
+    with pytest.raises(InvalidInputError, match=f"rt_priority .*got {bad}"):
+        _core.RobotLoop(
+            "127.0.0.1",
+            125.0,
+            *(list(lim[k]) for k in ("position_min", "position_max", "velocity")),
+            *(list(lim[k]) for k in ("acceleration", "jerk", "workspace_min", "workspace_max")),
+            rtde_port=_closed_port(),
+            rt_priority=bad,
+        )
+
+
+_CONNECT_AT_PRIORITY = """
+import sys
+from lifd.control.robot import ControlLimits, RobotConnectionError, UR5eController
+try:
+    UR5eController("127.0.0.1", rtde_port=int(sys.argv[1]), connect_timeout=0.5,
+                   limits=ControlLimits(rt_priority=20))
+except RobotConnectionError as e:
+    print(e)
+"""
+
+
+def test_refused_rt_priority_names_the_missing_capability():
+    # A child without CAP_SYS_NICE and with an rtprio limit of 0 cannot get SCHED_FIFO: it
+    # must fail with the capability named, before trying the (closed) port.
+    import resource
+    import shutil
+    import subprocess
+    import sys
+
+    setpriv = shutil.which("setpriv")
+    if setpriv is None:
+        pytest.skip("setpriv (util-linux) is needed to drop CAP_SYS_NICE")
+
+    def no_rtprio() -> None:
+        resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+
+    port = _closed_port()
+    cmd = [setpriv, "--bounding-set", "-sys_nice", "--inh-caps", "-sys_nice"]
+    out = subprocess.run(
+        [*cmd, sys.executable, "-c", _CONNECT_AT_PRIORITY, str(port)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        preexec_fn=no_rtprio,
+        check=False,
+    )
+    if out.returncode != 0 and "setpriv" in out.stderr:
+        pytest.skip(f"setpriv cannot drop capabilities here: {out.stderr.strip()}")
+    assert out.returncode == 0, out.stderr
+    assert "SCHED_FIFO priority 20" in out.stdout, out.stdout
+    assert "CAP_SYS_NICE" in out.stdout, out.stdout
+    assert "ulimit -r 20" in out.stdout, out.stdout
+    assert f":{port}" not in out.stdout, out.stdout

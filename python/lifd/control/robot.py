@@ -102,10 +102,16 @@ class ControlLimits:
         workspace_min, workspace_max: (3,) corners of the TCP box, base frame [m].
         command_timeout: no new command for this long [s] -> decelerate and hold
             (``math.inf`` disables it).
+        rt_priority: ``SCHED_FIFO`` priority (int in 1..99) of the native loop thread, or
+            None (default) for normal scheduling. Not best effort: when the kernel refuses it
+            (no ``CAP_SYS_NICE``, ``ulimit -r`` below it), connecting raises
+            `RobotConnectionError` naming what is missing, before anything is sent to the
+            controller. Use it whenever other threads or processes load the machine.
 
     Raises:
         ShapeError, NonFiniteError, ConfigError: a bound of the wrong shape, not finite, not
-            positive (rates) or a minimum not below its maximum.
+            positive (rates) or a minimum not below its maximum; an ``rt_priority`` that is
+            not an int in 1..99.
     """
 
     position_min: ArrayLike = -2 * math.pi
@@ -116,6 +122,7 @@ class ControlLimits:
     workspace_min: ArrayLike = field(default=(-0.9, -0.9, -0.1))
     workspace_max: ArrayLike = field(default=(0.9, 0.9, 1.1))
     command_timeout: float = 1.0
+    rt_priority: int | None = None
 
     def __post_init__(self) -> None:
         """Normalise every bound to a tuple of floats and check it."""
@@ -139,6 +146,14 @@ class ControlLimits:
         t = float(self.command_timeout)
         if math.isnan(t) or t <= 0:
             raise ConfigError(f"command_timeout must be > 0 s (inf disables it), got {t!r}")
+        p: object = self.rt_priority
+        if p is not None:
+            if isinstance(p, bool) or not isinstance(p, int | np.integer) or not 1 <= p <= 99:
+                raise ConfigError(
+                    "rt_priority must be an int SCHED_FIFO priority in [1, 99] or None, "
+                    f"got {p!r} ({type(p).__name__})"
+                )
+            object.__setattr__(self, "rt_priority", int(p))
 
     def as_arrays(self) -> dict[str, tuple[float, ...]]:
         """The bounds as tuples, keyed as the native loop takes them."""
@@ -279,7 +294,8 @@ class UR5eController:
     Args:
         host: controller address.
         frequency: control and RTDE output rate [Hz] (125 default; up to 500 on e-Series).
-        limits: joint limits, workspace box and command watchdog.
+        limits: joint limits, workspace box, command watchdog and the loop thread's
+            real-time priority (`ControlLimits.rt_priority`).
         lookahead: servoj lookahead [s] in [0.03, 0.2].
         gain: servoj gain in [100, 2000].
         rtde_port, script_port, dashboard_port: the controller's ports.
@@ -293,7 +309,8 @@ class UR5eController:
     The connection opens in the constructor (or `__enter__`); `close` is idempotent.
 
     Raises:
-        RobotConnectionError: the controller cannot be reached.
+        RobotConnectionError: the controller cannot be reached, or the loop thread may not
+            run at ``limits.rt_priority`` (no ``CAP_SYS_NICE`` / rtprio limit).
         RobotFaultError: the servo program does not start.
         InvalidInputError: bad parameters, or a recipe field the controller refuses
             (NOT_FOUND / IN_USE, named in the message).
@@ -340,6 +357,7 @@ class UR5eController:
             connect_timeout=connect_timeout,
             silence_hold=silence_hold,
             silence_fault=silence_fault,
+            rt_priority=self.limits.rt_priority,
         )
 
     @property

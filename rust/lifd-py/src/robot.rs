@@ -39,7 +39,8 @@ fn frame_of(name: &str) -> PyResult<TargetFrame> {
 ///
 /// Connects to the controller at host, sets up RTDE at `frequency` Hz, uploads the lifd_servo
 /// program and starts the loop thread. Limits are per joint (rad, rad/s, rad/s^2, rad/s^3);
-/// the workspace box is in metres, base frame.
+/// the workspace box is in metres, base frame. `rt_priority` (1..=99) runs the loop thread
+/// under SCHED_FIFO; a refused priority raises RobotConnectionError naming CAP_SYS_NICE.
 #[pyclass(name = "RobotLoop", module = "lifd._core", frozen)]
 pub struct PyRobotLoop {
     inner: RobotLoop,
@@ -53,7 +54,7 @@ impl PyRobotLoop {
         workspace_min, workspace_max, *, rtde_port = 30004, script_port = 30003,
         dashboard_port = 29999, command_timeout = 1.0, lookahead = 0.1, gain = 300.0,
         stop_deceleration = 4.0, register_base = 24, watchdog_hz = 10.0, connect_timeout = 3.0,
-        silence_hold = 1.5, silence_fault = 3.0
+        silence_hold = 1.5, silence_fault = 3.0, rt_priority = None
     ))]
     #[allow(clippy::too_many_arguments)]
     fn new(
@@ -79,6 +80,7 @@ impl PyRobotLoop {
         connect_timeout: f64,
         silence_hold: f64,
         silence_fault: f64,
+        rt_priority: Option<i32>,
     ) -> PyResult<Self> {
         let cfg = LoopConfig {
             host,
@@ -109,6 +111,7 @@ impl PyRobotLoop {
             connect_timeout,
             silence_hold,
             silence_fault,
+            rt_priority,
         };
         raise(cfg.validate())?;
         let now: f64 = py.import("time")?.call_method0("monotonic")?.extract()?;

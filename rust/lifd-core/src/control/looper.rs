@@ -17,6 +17,7 @@
 //! a program that replaces it), pauses the stream and disconnects.
 
 pub mod core;
+pub mod priority;
 pub mod stats;
 pub mod targets;
 #[cfg(test)]
@@ -78,6 +79,9 @@ pub struct LoopConfig {
     /// Stream gap that faults the loop, in periods (3; raise it only for a simulator on an
     /// overloaded machine).
     pub silence_fault: f64,
+    /// `SCHED_FIFO` priority (1..=99) of the loop thread, or `None` for normal scheduling
+    /// ([`priority`]). A refused priority makes [`RobotLoop::connect`] fail.
+    pub rt_priority: Option<i32>,
 }
 
 impl LoopConfig {
@@ -101,6 +105,7 @@ impl LoopConfig {
             connect_timeout: 3.0,
             silence_hold: 1.5,
             silence_fault: 3.0,
+            rt_priority: None,
         }
     }
 
@@ -112,6 +117,7 @@ impl LoopConfig {
         self.limits.validate()?;
         self.workspace.validate()?;
         self.script.validate()?;
+        priority::validate(self.rt_priority)?;
         let ranges: [(&str, f64, f64, f64); 5] = [
             ("frequency", self.frequency, 1.0, 500.0),
             ("lookahead", self.lookahead, 0.03, 0.2),
@@ -265,9 +271,15 @@ impl RobotLoop {
     /// # Errors
     /// [`Error::InvalidArgument`] for a bad configuration or an arm outside the limits;
     /// [`Error::NotFound`] / [`Error::InUse`] for refused recipe fields; [`Error::Io`] when the
-    /// controller cannot be reached; [`Error::State`] when the program does not start.
+    /// controller cannot be reached or the real-time priority is refused (the message names
+    /// the missing `CAP_SYS_NICE` / rtprio limit); [`Error::State`] when the program does not
+    /// start.
     pub fn connect(cfg: LoopConfig, monotonic_now: f64) -> Result<Self> {
         cfg.validate()?;
+        if let Some(p) = cfg.rt_priority {
+            // Refused before anything reaches the controller.
+            priority::probe(p)?;
+        }
         let clock = HostClock::anchored(monotonic_now);
         let (session, io, first, kinematics, seq) = thread::start_session(&cfg, &clock)?;
         let core_cfg = CoreConfig {
@@ -301,11 +313,22 @@ impl RobotLoop {
             stop: AtomicBool::new(false),
         });
         let worker = Arc::clone(&shared);
+        let rt_priority = cfg.rt_priority;
+        let (started_tx, started_rx) = std::sync::mpsc::channel::<Result<()>>();
         let handle = std::thread::Builder::new()
             .name("lifd-rtde-loop".into())
-            .spawn(move || thread::run(session, io, &worker, clock))
+            .spawn(move || {
+                let started = rt_priority.map_or(Ok(()), priority::apply_to_current_thread);
+                let ok = started.is_ok();
+                let _ = started_tx.send(started);
+                if ok {
+                    thread::run(session, io, &worker, clock)
+                } else {
+                    Some(session)
+                }
+            })
             .map_err(|e| Error::State(format!("cannot start the control thread: {e}")))?;
-        Ok(Self {
+        let this = Self {
             cfg,
             kinematics,
             clock,
@@ -313,7 +336,20 @@ impl RobotLoop {
             thread: Mutex::new(Some(handle)),
             ik_seed: Mutex::new(first.q),
             closed: AtomicBool::new(false),
-        })
+        };
+        let started = started_rx.recv().unwrap_or_else(|_| {
+            Err(Error::State(
+                "the control thread ended before it started".into(),
+            ))
+        });
+        match started {
+            Ok(()) => Ok(this),
+            Err(e) => {
+                // The thread sent nothing: stop the program and disconnect.
+                let _ = this.close();
+                Err(e)
+            }
+        }
     }
 
     /// The configuration it runs with.
