@@ -223,6 +223,11 @@ pub(super) fn record(obs: &Observation, core: &Core, seq: i32) -> TickRecord {
     }
 }
 
+/// How long a read whose deadline already passed still waits for data: a deadline missed
+/// while this thread was not running (a slow hand-over from `connect`, preemption) must look
+/// at what arrived meanwhile, so that silence is judged by the socket, not by our lateness.
+const LATE_READ_GRACE: Duration = Duration::from_micros(100);
+
 /// Longest braking phase when closing [s].
 const SHUTDOWN_BRAKE_LIMIT: Duration = Duration::from_secs(3);
 
@@ -247,7 +252,10 @@ pub(super) fn run(
                 break;
             }
         }
-        let outcome = session.read_newest(clock.instant(deadline), &mut io.values);
+        let until = clock
+            .instant(deadline)
+            .max(Instant::now() + LATE_READ_GRACE);
+        let outcome = session.read_newest(until, &mut io.values);
         let registers = match outcome {
             Ok(ReadOutcome::Data { skipped }) => {
                 let obs = io.observe(clock.now());
