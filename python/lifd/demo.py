@@ -734,7 +734,7 @@ def phase_report(s: DemoSettings, phases: _Phases, wall: float) -> dict[str, Any
         "seed": s.seed,
         "preset": s.config.name,
         "machine": {"cpus": os.cpu_count(), "load_average": list(os.getloadavg())},
-        "seconds": {**timing, "total": wall},
+        "seconds": {**timing, "total": max(wall, sum(timing.values()))},
         "results": res,
         "verdict": verdict,
     }
