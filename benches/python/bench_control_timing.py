@@ -26,6 +26,35 @@ a process of its own, so in a real DP deployment it is the policy process that h
 and the baseline's numbers here are a harsher case than DP's own set-up (``--no-spin`` runs
 without it). Timings depend on the machine and on everything else running on it; the machine
 (``lscpu`` model, cores, load averages) is printed with the table.
+
+``--rt-priority N`` runs our loop thread under SCHED_FIFO at N (``ControlLimits.rt_priority``;
+needs CAP_SYS_NICE or ``ulimit -r``); the baseline runs as Diffusion Policy runs it, without.
+
+Measured 2026-12-17 (18:21 and 18:26 UTC, two runs A / B) on an Intel Xeon @ 2.00GHz, 2 cores,
+shared: load averages 5.2-7.6 (A) and 3.0-4.8 (B) from other jobs (a CI build, training
+processes) on top of the issue's load (GIL spinner + busy process); ``--seconds 60
+--sim-rt-priority 70 --rt-priority 80``; simulator at 500 Hz::
+
+                                      dp125 A/B     lifd125 A/B     lifd500 A/B
+    command latency p50 [ms] (sim)   3.03 / 4.00     0.30 / 0.20     0.14 / 0.13
+    command latency p99 [ms] (sim)   7.55 / 8.02     6.49 / 7.24     2.30 / 1.22
+    command latency max [ms] (sim)  73.72 / 17.30   15.90 / 9.96     4.79 / 6.18
+    state packages (periods)         7487 / 7498     7575 / 7541     1832 / 5172
+    periods without a command        4505 / 3942      823 / 100       837 / 1352
+    sequence-echo loss                n/a / n/a       832 / 103       837 / 1353
+    sim output period max [ms]      75.33 / 21.94   24.98 / 21.98    9.56 / 10.32
+    client period p99 [ms]          69.53 / 43.12    8.70 / 8.54     2.64 / 2.53
+    client period max [ms]         151.71 / 158.00  24.97 / 21.98    9.35 / 10.33
+    client deadline misses           2839 / 3393       17 / 7          16 / 27
+
+lifd500 faulted both times ("RTDE stream silent" 8.0 ms after 3.7 s, 6.7 ms after 10.3 s:
+the simulator's own output stalled, max output period ~10 ms = 5 periods); lifd125 ran the
+full 60 s. Without ``--rt-priority`` our loop faulted at once under this load (earlier run).
+The issue's targets are not met here: the periods without a command and the echo losses come
+in pairs with superseded commands (two inputs stamped in one output period), which points at
+the simulator: only its tick thread is SCHED_FIFO, its session reader threads (which stamp
+inputs) run at normal priority and share its GIL (sim output period max 22-25 ms while our
+client period p99 stayed at 8.5-8.7 ms). A quiet machine or a real arm is still to measure.
 """
 
 from __future__ import annotations
@@ -233,8 +262,9 @@ def _field(obj: Any, name: str) -> Any:
     return obj.get(name) if isinstance(obj, dict) else getattr(obj, name, None)
 
 
-def run_lifd(seconds: float, frequency: float, spin: bool) -> dict[str, Any]:
-    """Our loop; returns its window and its own stats, or ``available: False``."""
+def run_lifd(seconds: float, frequency: float, spin: bool, rt_priority: int = 0) -> dict[str, Any]:
+    """Our loop (thread at SCHED_FIFO ``rt_priority``, 0: normal); window and stats, or
+    ``available: False``."""
     try:
         from lifd.control.robot import ControlLimits, RobotError, UR5eController
     except ImportError as e:
@@ -245,7 +275,8 @@ def run_lifd(seconds: float, frequency: float, spin: bool) -> dict[str, Any]:
     pose0 = receive.getActualTCPPose()
     receive.disconnect()
     try:
-        robot = UR5eController(HOST, frequency=frequency, limits=ControlLimits())
+        limits = ControlLimits(rt_priority=rt_priority or None)
+        robot = UR5eController(HOST, frequency=frequency, limits=limits)
     except AttributeError as e:  # the Python side landed before the native loop was built
         return {"available": False, "why": f"lifd._core: {e}"}
     with robot:
@@ -355,11 +386,13 @@ def busy_process(enabled: bool) -> Iterator[None]:
             proc.wait()
 
 
-def run_case(name: str, seconds: float, spin: bool) -> dict[str, Any]:
+def run_case(name: str, seconds: float, spin: bool, rt_priority: int = 0) -> dict[str, Any]:
     """One case in a fresh child process (this script with ``--child``)."""
     cmd = [sys.executable, __file__, "--child", name, "--seconds", str(seconds)]
     if not spin:
         cmd.append("--no-spin")
+    if rt_priority:
+        cmd += ["--rt-priority", str(rt_priority)]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=seconds + 300, check=False)
     for line in reversed(out.stdout.splitlines()):
         if line.startswith("RESULT "):
@@ -417,7 +450,8 @@ def table(
         f"load: {'a GIL-spinning thread in the loop process, ' if args.spin else ''}"
         f"{'a busy process; ' if args.busy else ''}{args.seconds:g} s per case; simulator "
         "UR5e e-Series at 500 Hz"
-        + (f", tick thread SCHED_FIFO {args.sim_rt_priority}" if args.sim_rt_priority else ""),
+        + (f", tick thread SCHED_FIFO {args.sim_rt_priority}" if args.sim_rt_priority else "")
+        + (f"; our loop thread SCHED_FIFO {args.rt_priority}" if args.rt_priority else ""),
         "",
         "".ljust(width) + "".join(n.rjust(14) for n in names),
     ]
@@ -483,13 +517,24 @@ def main(argv: list[str] | None = None) -> int:
         metavar="N",
         help="run the simulator's tick thread SCHED_FIFO at N (its --rt-priority; default off)",
     )
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run our loop thread SCHED_FIFO at N (ControlLimits.rt_priority; default off; "
+        "the dp125 baseline runs as Diffusion Policy does, without)",
+    )
     p.add_argument("--json", type=Path, help="also write the results here")
     p.add_argument("--child", choices=list(CASES), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
         kind, hz = CASES[args.child]
-        runner = run_dp if kind == "dp" else run_lifd
-        print("RESULT " + json.dumps(runner(args.seconds, hz, args.spin)), flush=True)
+        if kind == "dp":
+            result = run_dp(args.seconds, hz, args.spin)
+        else:
+            result = run_lifd(args.seconds, hz, args.spin, args.rt_priority)
+        print("RESULT " + json.dumps(result), flush=True)
         return 0
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
     unknown = sorted(set(cases) - set(CASES))
@@ -504,7 +549,7 @@ def main(argv: list[str] | None = None) -> int:
         with sim, busy_process(args.busy):
             for name in cases:
                 print(f"running {name} for {args.seconds:g} s ...", file=sys.stderr, flush=True)
-                results[name] = run_case(name, args.seconds, args.spin)
+                results[name] = run_case(name, args.seconds, args.spin, args.rt_priority)
         report = json.loads(json_path.read_text()) if json_path.exists() else {"sessions": []}
     for r in results.values():
         if r.get("available"):
