@@ -4,39 +4,16 @@ from __future__ import annotations
 
 import json
 
-import pytest
 import torch
 from safetensors.torch import load_file
+from train_helpers import run_kwargs, stage_fixtures
 
 from lifd.cli.main import main
-from lifd.config import apply_overrides, preset
 from lifd.imagine.model import Imagine
-from lifd.train.fixture import SMALL_OVERRIDES, synthetic_demo_store
+from lifd.train.fixture import SMALL_OVERRIDES
 from lifd.train.imagine import imagine_window_loss, train_imagine
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One intra-op thread: on the shared 2-core machine more threads only contend."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="module")
-def cfg():
-    return apply_overrides(preset("tiny"), list(SMALL_OVERRIDES))
-
-
-@pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    return synthetic_demo_store(tmp_path_factory.mktemp("imagine") / "demos", episodes=4, steps=6)
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("imagine-cache")
+one_thread, cfg, store, cache = stage_fixtures("imagine")
 
 
 def test_memory_carries_gradient_back_through_the_window(cfg):
@@ -59,18 +36,7 @@ def test_memory_carries_gradient_back_through_the_window(cfg):
 
 
 def test_run_writes_its_folder_and_scores_held_out_episodes(tmp_path, cfg, store, cache):
-    run = train_imagine(
-        cfg,
-        store,
-        tmp_path,
-        cache_dir=cache,
-        steps=3,
-        batch_size=2,
-        window=3,
-        language="hashed",
-        checkpoint_every=2,
-        progress=False,
-    )
+    run = train_imagine(cfg, store, tmp_path, **run_kwargs(cache, steps=3, checkpoint_every=2))
     for key in ("sci", "loss", "targets"):
         assert key in run.before
         assert key in run.after
@@ -88,16 +54,7 @@ def test_run_writes_its_folder_and_scores_held_out_episodes(tmp_path, cfg, store
 
 
 def test_resume_after_an_interruption_gives_the_same_weights(tmp_path, cfg, store, cache):
-    kw = {
-        "cache_dir": cache,
-        "steps": 4,
-        "batch_size": 2,
-        "window": 3,
-        "language": "hashed",
-        "checkpoint_every": 1,
-        "progress": False,
-        "evaluate": False,
-    }
+    kw = run_kwargs(cache, checkpoint_every=1, evaluate=False)
     train_imagine(cfg, store, tmp_path / "straight", **kw)
     train_imagine(cfg, store, tmp_path / "broken", stop_after=2, **kw)
     assert (tmp_path / "broken" / "latest").read_text() == "ckpt-00000002"

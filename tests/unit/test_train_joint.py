@@ -4,43 +4,19 @@ from __future__ import annotations
 
 import json
 
-import pytest
 import torch
 from safetensors.torch import load_file
+from train_helpers import run_kwargs, stage_fixtures
 
-from lifd.config import apply_overrides, preset
 from lifd.look.teacher import Teacher
 from lifd.model import LifdModel
 from lifd.train.distributed import Dist
-from lifd.train.fixture import SMALL_OVERRIDES, synthetic_demo_store
 from lifd.train.joint import JointBatches, JointObjective, JointParts, train_joint
 from lifd.train.parts import fresh_imagine, frozen_encoder, prepare_caches
 from lifd.train.policy import fresh_policy
 from lifd.train.windows import TrainData
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One intra-op thread: on the shared 2-core machine more threads only contend."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="module")
-def cfg():
-    return apply_overrides(preset("tiny"), list(SMALL_OVERRIDES))
-
-
-@pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    return synthetic_demo_store(tmp_path_factory.mktemp("joint") / "demos", episodes=4, steps=6)
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("joint-cache")
+one_thread, cfg, store, cache = stage_fixtures("joint")
 
 
 def test_one_step_reaches_every_trained_part_and_not_the_ema(cfg, store, cache):
@@ -83,15 +59,7 @@ def test_one_step_reaches_every_trained_part_and_not_the_ema(cfg, store, cache):
 
 
 def test_run_writes_its_parts_and_resumes_exactly(tmp_path, cfg, store, cache):
-    kw = {
-        "cache_dir": cache,
-        "steps": 4,
-        "batch_size": 2,
-        "window": 3,
-        "language": "hashed",
-        "checkpoint_every": 2,
-        "progress": False,
-    }
+    kw = run_kwargs(cache, checkpoint_every=2)
     run = train_joint(cfg, store, tmp_path / "a", **kw)
     for key in ("teacher_disagreement", "imagine_sci", "policy_l1"):
         assert key in run.before

@@ -4,39 +4,15 @@ from __future__ import annotations
 
 import json
 
-import pytest
 import torch
 from safetensors.torch import load_file
+from train_helpers import run_kwargs, stage_fixtures
 
-from lifd.config import apply_overrides, preset
 from lifd.model import LifdModel
-from lifd.train.fixture import SMALL_OVERRIDES, synthetic_demo_store
 from lifd.train.policy import PolicyObjective, fresh_policy, train_policy
 from lifd.train.windows import Normalizer
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One intra-op thread: on the shared 2-core machine more threads only contend."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="module")
-def cfg():
-    return apply_overrides(preset("tiny"), list(SMALL_OVERRIDES))
-
-
-@pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    return synthetic_demo_store(tmp_path_factory.mktemp("policy") / "demos", episodes=4, steps=6)
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("policy-cache")
+one_thread, cfg, store, cache = stage_fixtures("policy")
 
 
 def _norm(cfg):
@@ -74,15 +50,7 @@ def test_objective_trains_readout_and_head_on_normalised_actions(cfg):
 
 
 def test_run_lowers_validation_l1_exports_a_model_and_resumes(tmp_path, cfg, store, cache):
-    kw = {
-        "cache_dir": cache,
-        "steps": 30,
-        "batch_size": 4,
-        "window": 3,
-        "language": "hashed",
-        "checkpoint_every": 10,
-        "progress": False,
-    }
+    kw = run_kwargs(cache, steps=30, batch_size=4, checkpoint_every=10)
     run = train_policy(cfg, store, tmp_path / "a", **kw)
     assert run.after["l1"] < run.before["l1"]
     report = json.loads((tmp_path / "a" / "report.json").read_text())

@@ -5,30 +5,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from train_helpers import stage_fixtures
 
-from lifd.config import apply_overrides, preset
 from lifd.data.store import EpisodeStore
 from lifd.do.language import LanguageEncoder
 from lifd.errors import InvalidInputError, UnknownFieldError
 from lifd.train.cache import build_frames, build_targets, images_to_tensor, module_fingerprint
 from lifd.train.distributed import Dist
-from lifd.train.fixture import SMALL_OVERRIDES, synthetic_demo_store
+from lifd.train.fixture import synthetic_demo_store
 from lifd.train.parts import frozen_encoder, frozen_teacher, prepare_caches
 from lifd.train.windows import TrainData, split_episodes
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One intra-op thread: on the shared 2-core machine more threads only contend."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="module")
-def cfg():
-    return apply_overrides(preset("tiny"), list(SMALL_OVERRIDES))
+one_thread, cfg = stage_fixtures("windows")[:2]
 
 
 @pytest.fixture(scope="module")

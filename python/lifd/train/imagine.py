@@ -36,15 +36,9 @@ from lifd.errors import InvalidInputError
 from lifd.imagine.model import Imagine, ImagineContext
 from lifd.sci import scene_contradiction
 from lifd.train.checkpoint import save_tensors_atomic
-from lifd.train.distributed import Dist, init_from_env
+from lifd.train.distributed import Dist
 from lifd.train.loop import train_loop
-from lifd.train.parts import (
-    LanguageChoice,
-    fresh_imagine,
-    frozen_encoder,
-    frozen_teacher,
-    prepare_caches,
-)
+from lifd.train.parts import LanguageChoice, fresh_imagine, run_report, scored_episodes, setup_run
 from lifd.train.windows import TrainData, WindowBatch
 
 __all__ = [
@@ -239,27 +233,26 @@ def train_imagine(
         An :class:`ImagineRun`.
     """
     started = time.perf_counter()
-    where = init_from_env() if where is None else where
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    steps = config.train.steps if steps is None else steps
-    batch_size = config.train.batch_size if batch_size is None else batch_size
-    window = config.train.window if window is None else window
-    encoder = frozen_encoder(config, encoder_path).to(where.device)
-    teacher = frozen_teacher(config, teacher_path).to(where.device)
-    caches = prepare_caches(
+    run = setup_run(
         config,
         store,
-        Path(cache_dir) if cache_dir is not None else out / "cache",
-        encoder,
-        teacher,
-        language=language,
+        out_dir,
         where=where,
-        progress=progress and where.is_main,
+        steps=steps,
+        batch_size=batch_size,
+        window=window,
+        encoder_path=encoder_path,
+        teacher_path=teacher_path,
+        with_teacher=True,
+        cache_dir=cache_dir,
+        language=language,
+        progress=progress,
     )
+    where, out, caches = run.where, run.out, run.caches
+    steps, batch_size, window = run.steps, run.batch_size, run.window
     data = TrainData(caches.frames, caches.targets, held_out=held_out, seed=config.train.seed)
     imagine = fresh_imagine(config).to(where.device).train()
-    held = data.held_out_episodes if len(data.held_out_episodes) else data.train_episodes
+    held = scored_episodes(data)
     before = evaluate_imagine(imagine, data, held) if evaluate else {}
     result = train_loop(
         config=config,
@@ -285,16 +278,7 @@ def train_imagine(
     if where.is_main:
         save_tensors_atomic(imagine.state_dict(), out / "imagine.safetensors")
         save_config(config, out / "config.yaml")
-        report: dict[str, Any] = {
-            "steps": steps,
-            "resumed_from": result.resumed_from,
-            "device": str(where.device),
-            "world_size": where.world,
-            "film_only": config.ablation.film_only,
-            "before": before,
-            "after": after,
-            "samples_per_s": rate,
-            "seconds": seconds,
-        }
+        extra = {"film_only": config.ablation.film_only}
+        report = run_report(run, result, extra, before, after, rate, seconds)
         (out / "report.json").write_text(json.dumps(report, indent=1))
     return ImagineRun(out, steps, before, after, seconds, rate, result.resumed_from, imagine)

@@ -49,15 +49,17 @@ from lifd.imagine.model import Imagine, ImagineContext
 from lifd.look.teacher import Teacher, curriculum_level, ema_beta, sample_subsets
 from lifd.train.cache import build_scenes, build_targets, module_fingerprint
 from lifd.train.checkpoint import save_tensors_atomic
-from lifd.train.distributed import Dist, init_from_env
+from lifd.train.distributed import Dist
 from lifd.train.imagine import evaluate_imagine
 from lifd.train.loop import train_loop
 from lifd.train.parts import (
     LanguageChoice,
     export_model,
     fresh_imagine,
-    frozen_encoder,
-    prepare_caches,
+    fresh_teacher,
+    run_report,
+    scored_episodes,
+    setup_run,
 )
 from lifd.train.policy import PolicyParts, evaluate_policy, fresh_policy
 from lifd.train.teacher import evaluate_teacher
@@ -307,30 +309,29 @@ def train_joint(
         A :class:`JointRun`.
     """
     started = time.perf_counter()
-    where = init_from_env() if where is None else where
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    steps = config.train.steps if steps is None else steps
-    batch_size = config.train.batch_size if batch_size is None else batch_size
-    window = config.train.window if window is None else window
-    encoder = frozen_encoder(config, encoder_path).to(where.device)
-    caches = prepare_caches(
+    run = setup_run(
         config,
         store,
-        Path(cache_dir) if cache_dir is not None else out / "cache",
-        encoder,
-        None,
-        language=language,
+        out_dir,
         where=where,
-        progress=progress and where.is_main,
+        steps=steps,
+        batch_size=batch_size,
+        window=window,
+        encoder_path=encoder_path,
+        teacher_path=None,
+        with_teacher=False,
+        cache_dir=cache_dir,
+        language=language,
+        progress=progress,
     )
+    where, out, caches, encoder = run.where, run.out, run.caches, run.encoder
+    steps, batch_size, window = run.steps, run.batch_size, run.window
     data = TrainData(caches.frames, held_out=held_out, seed=config.train.seed)
     views = data.view_lst(caches.views)
-    torch.manual_seed(config.train.seed + 1)
-    teacher = Teacher(config.teacher, config.d, half_blind=config.ablation.half_blind_teacher)
+    teacher = fresh_teacher(config)
     parts = JointParts(teacher, fresh_imagine(config), fresh_policy(config, data.normalizer()))
     parts.to(where.device).train()
-    held = data.held_out_episodes if len(data.held_out_episodes) else data.train_episodes
+    held = scored_episodes(data)
 
     def score() -> dict[str, float]:
         if not (evaluate and where.is_main):
@@ -383,15 +384,6 @@ def train_joint(
             norm=parts.policy.normalizer,
         )
         save_config(config, out / "config.yaml")
-        report: dict[str, Any] = {
-            "steps": steps,
-            "resumed_from": result.resumed_from,
-            "device": str(where.device),
-            "world_size": where.world,
-            "before": before,
-            "after": after,
-            "samples_per_s": rate,
-            "seconds": seconds,
-        }
+        report = run_report(run, result, {}, before, after, rate, seconds)
         (out / "report.json").write_text(json.dumps(report, indent=1))
     return JointRun(out, steps, before, after, seconds, rate, result.resumed_from)

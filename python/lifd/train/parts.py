@@ -11,8 +11,9 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
+import numpy as np
 import torch
 from safetensors.torch import load_file
 from torch import Tensor, nn
@@ -26,17 +27,23 @@ from lifd.imagine.model import Imagine
 from lifd.look.encoder import LookEncoder
 from lifd.look.teacher import Teacher
 from lifd.train.cache import build_frames, build_targets, module_fingerprint
-from lifd.train.distributed import Dist
-from lifd.train.windows import Normalizer
+from lifd.train.distributed import Dist, init_from_env
+from lifd.train.loop import LoopResult
+from lifd.train.windows import Normalizer, TrainData
 
 __all__ = [
     "Caches",
     "LanguageChoice",
+    "RunSetup",
     "export_model",
+    "fresh_teacher",
     "frozen_encoder",
     "frozen_teacher",
     "load_module",
     "prepare_caches",
+    "run_report",
+    "scored_episodes",
+    "setup_run",
 ]
 
 LanguageChoice = Literal["minilm", "hashed"]
@@ -77,10 +84,15 @@ def frozen_encoder(config: LifdConfig, path: str | os.PathLike[str] | None) -> L
     return encoder
 
 
+def fresh_teacher(config: LifdConfig) -> Teacher:
+    """A_phi initialised from ``train.seed`` (the same init whether frozen or trained jointly)."""
+    torch.manual_seed(config.train.seed + 1)
+    return Teacher(config.teacher, config.d, half_blind=config.ablation.half_blind_teacher)
+
+
 def frozen_teacher(config: LifdConfig, path: str | os.PathLike[str] | None) -> Teacher:
     """A_phi with the stage-2 weights (online, predictor and EMA target), frozen."""
-    torch.manual_seed(config.train.seed + 1)
-    teacher = Teacher(config.teacher, config.d, half_blind=config.ablation.half_blind_teacher)
+    teacher = fresh_teacher(config)
     if path is not None:
         load_module(teacher, path, "teacher")
     teacher.requires_grad_(False)
@@ -165,6 +177,105 @@ def prepare_caches(
         return caches
     where.barrier()
     return build()  # finds every folder rank 0 wrote
+
+
+@dataclass(frozen=True)
+class RunSetup:
+    """The common start of a stage run (see :func:`setup_run`).
+
+    Attributes:
+        where: the process group.
+        out: the run folder (created).
+        steps, batch_size, window: the run's sizes, ``train.*`` where not given.
+        encoder: the frozen E on ``where.device``.
+        teacher: the frozen teacher on ``where.device``, or None when the run trains its own.
+        caches: the demo store's caches (targets only with a frozen teacher).
+    """
+
+    where: Dist
+    out: Path
+    steps: int
+    batch_size: int
+    window: int
+    encoder: LookEncoder
+    teacher: Teacher | None
+    caches: Caches
+
+
+def setup_run(
+    config: LifdConfig,
+    store: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    *,
+    where: Dist | None,
+    steps: int | None,
+    batch_size: int | None,
+    window: int | None,
+    encoder_path: str | os.PathLike[str] | None,
+    teacher_path: str | os.PathLike[str] | None,
+    with_teacher: bool,
+    cache_dir: str | os.PathLike[str] | None,
+    language: LanguageChoice,
+    progress: bool,
+) -> RunSetup:
+    """Start a stage run: the process group, the run folder, the sizes, frozen E and caches.
+
+    In this order (the seeded initialisations depend on it): :func:`init_from_env` when
+    ``where`` is None, ``out_dir`` created, the ``train.steps``/``batch_size``/``window``
+    defaults, :func:`frozen_encoder`, :func:`frozen_teacher` (only when ``with_teacher``), then
+    :func:`prepare_caches` in ``cache_dir`` (default ``<out_dir>/cache``), with progress bars on
+    rank 0 only.
+
+    Returns:
+        A :class:`RunSetup`.
+    """
+    where = init_from_env() if where is None else where
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    steps = config.train.steps if steps is None else steps
+    batch_size = config.train.batch_size if batch_size is None else batch_size
+    window = config.train.window if window is None else window
+    encoder = frozen_encoder(config, encoder_path).to(where.device)
+    teacher = frozen_teacher(config, teacher_path).to(where.device) if with_teacher else None
+    caches = prepare_caches(
+        config,
+        store,
+        Path(cache_dir) if cache_dir is not None else out / "cache",
+        encoder,
+        teacher,
+        language=language,
+        where=where,
+        progress=progress and where.is_main,
+    )
+    return RunSetup(where, out, steps, batch_size, window, encoder, teacher, caches)
+
+
+def scored_episodes(data: TrainData) -> np.ndarray[Any, np.dtype[np.int64]]:
+    """The held-out episodes, or the training ones when none is held out."""
+    return data.held_out_episodes if len(data.held_out_episodes) else data.train_episodes
+
+
+def run_report(
+    run: RunSetup,
+    result: LoopResult,
+    extra: dict[str, Any],
+    before: dict[str, float],
+    after: dict[str, float],
+    rate: float,
+    seconds: float,
+) -> dict[str, Any]:
+    """A stage's ``report.json``: steps, resume, device and world, ``extra``, the scores."""
+    return {
+        "steps": run.steps,
+        "resumed_from": result.resumed_from,
+        "device": str(run.where.device),
+        "world_size": run.where.world,
+        **extra,
+        "before": before,
+        "after": after,
+        "samples_per_s": rate,
+        "seconds": seconds,
+    }
 
 
 def export_model(

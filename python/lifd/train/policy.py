@@ -39,16 +39,16 @@ from lifd.do.policy import PolicyHead, make_policy_head, policy_loss
 from lifd.focus.slots import SceneReadout, make_readout
 from lifd.train.cache import build_scenes, module_fingerprint
 from lifd.train.checkpoint import save_tensors_atomic
-from lifd.train.distributed import Dist, init_from_env
+from lifd.train.distributed import Dist
 from lifd.train.loop import train_loop
 from lifd.train.parts import (
     LanguageChoice,
     export_model,
     fresh_imagine,
-    frozen_encoder,
-    frozen_teacher,
     load_module,
-    prepare_caches,
+    run_report,
+    scored_episodes,
+    setup_run,
 )
 from lifd.train.windows import Normalizer, TrainData, WindowBatch
 
@@ -222,24 +222,25 @@ def train_policy(
         A :class:`PolicyRun`.
     """
     started = time.perf_counter()
-    where = init_from_env() if where is None else where
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    steps = config.train.steps if steps is None else steps
-    batch_size = config.train.batch_size if batch_size is None else batch_size
-    window = config.train.window if window is None else window
-    encoder = frozen_encoder(config, encoder_path).to(where.device)
-    teacher = frozen_teacher(config, teacher_path).to(where.device)
-    caches = prepare_caches(
+    run = setup_run(
         config,
         store,
-        Path(cache_dir) if cache_dir is not None else out / "cache",
-        encoder,
-        teacher,
-        language=language,
+        out_dir,
         where=where,
-        progress=progress and where.is_main,
+        steps=steps,
+        batch_size=batch_size,
+        window=window,
+        encoder_path=encoder_path,
+        teacher_path=teacher_path,
+        with_teacher=True,
+        cache_dir=cache_dir,
+        language=language,
+        progress=progress,
     )
+    where, out, caches = run.where, run.out, run.caches
+    steps, batch_size, window = run.steps, run.batch_size, run.window
+    encoder, teacher = run.encoder, run.teacher
+    assert teacher is not None
     imagine = fresh_imagine(config)
     if imagine_path is not None:
         load_module(imagine, imagine_path, "Imagine")
@@ -267,7 +268,7 @@ def train_policy(
         caches.frames, caches.targets, scene_dir, held_out=held_out, seed=config.train.seed
     )
     parts = fresh_policy(config, data.normalizer()).to(where.device).train()
-    held = data.held_out_episodes if len(data.held_out_episodes) else data.train_episodes
+    held = scored_episodes(data)
     before = evaluate_policy(parts, data, held)
     result = train_loop(
         config=config,
@@ -303,16 +304,7 @@ def train_policy(
             norm=parts.normalizer,
         )
         save_config(config, out / "config.yaml")
-        report: dict[str, Any] = {
-            "steps": steps,
-            "resumed_from": result.resumed_from,
-            "device": str(where.device),
-            "world_size": where.world,
-            "scene_steps": scene_steps,
-            "before": before,
-            "after": after,
-            "samples_per_s": rate,
-            "seconds": seconds,
-        }
+        extra = {"scene_steps": scene_steps}
+        report = run_report(run, result, extra, before, after, rate, seconds)
         (out / "report.json").write_text(json.dumps(report, indent=1))
     return PolicyRun(out, steps, before, after, seconds, rate, result.resumed_from)

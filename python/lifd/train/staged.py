@@ -30,7 +30,7 @@ from lifd.config import LifdConfig, apply_overrides
 from lifd.train.distributed import Dist, init_from_env
 from lifd.train.imagine import train_imagine
 from lifd.train.look import train_look
-from lifd.train.parts import LanguageChoice, frozen_encoder, prepare_caches
+from lifd.train.parts import LanguageChoice, setup_run
 from lifd.train.policy import train_policy
 from lifd.train.teacher import train_teacher
 from lifd.train.windows import TrainData
@@ -118,17 +118,21 @@ def train_staged(
         where.barrier()
         encoder_path = out / "look" / "encoder.safetensors"
 
-    encoder = frozen_encoder(config, encoder_path).to(where.device)
-    caches = prepare_caches(
+    caches = setup_run(
         config,
         store,
-        cache,
-        encoder,
-        None,
-        language=language,
+        out,
         where=where,
-        progress=progress and where.is_main,
-    )
+        steps=steps,
+        batch_size=batch_size,
+        window=window,
+        encoder_path=encoder_path,
+        teacher_path=None,
+        with_teacher=False,
+        cache_dir=cache,
+        language=language,
+        progress=progress,
+    ).caches
     data = TrainData(caches.frames, held_out=held_out, seed=config.train.seed)
     views = data.view_lst(caches.views)
     train_views = [views[int(e)] for e in data.train_episodes if int(e) in views]
