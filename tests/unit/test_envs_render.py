@@ -321,3 +321,29 @@ def test_anchor_errors(world):
             np.zeros((2, 4, 4)),
             np.ones((2, 4, 4), bool),
         )
+
+
+def test_mujoco_gl_set_after_mujoco_was_imported_is_honoured():
+    # `lifd demo` sets MUJOCO_GL=egl after earlier code (or an earlier test) may have imported
+    # mujoco with MUJOCO_GL unset, which binds mujoco.GLContext to GLFW; without a display that
+    # GLFW context fails. The renderer must import the named backend itself.
+    code = textwrap.dedent(
+        """
+        import os
+        os.environ.pop("MUJOCO_GL", None)
+        os.environ.pop("DISPLAY", None)
+        os.environ.pop("WAYLAND_DISPLAY", None)
+        import mujoco
+        os.environ["MUJOCO_GL"] = "egl"
+        from lifd.envs import render
+        ctx = render._new_gl_context(8, 8)
+        print(type(ctx).__module__)
+        ctx.free()
+        """
+    )
+    env = {k: v for k, v in __import__("os").environ.items() if k not in ("MUJOCO_GL", "DISPLAY")}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "mujoco.egl"

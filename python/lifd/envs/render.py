@@ -90,6 +90,9 @@ def _close_all() -> None:
         renderer.close()
 
 
+_BACKEND_MODULES = {"egl": "mujoco.egl", "osmesa": "mujoco.osmesa", "glfw": "mujoco.glfw"}
+
+
 def _new_gl_context(width: int, height: int) -> _GLContext:
     """A current OpenGL context from the backend MUJOCO_GL names, or a headless one."""
     backend = os.environ.get("MUJOCO_GL", "").strip().lower()
@@ -97,8 +100,16 @@ def _new_gl_context(width: int, height: int) -> _GLContext:
         os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
     )
     errors: list[str] = []
-    if backend or not headless:
-        factories: list[tuple[str, Any]] = [(backend or "default", lambda: mujoco.GLContext)]
+    if backend in _BACKEND_MODULES:
+        # Import the named backend's module itself: `mujoco.GLContext` is bound when mujoco is
+        # first imported, so a MUJOCO_GL set after that import (by a CLI, or by an earlier test
+        # in the same process) would otherwise still get the backend chosen back then.
+        module = _BACKEND_MODULES[backend]
+        factories: list[tuple[str, Any]] = [
+            (backend, lambda: __import__(module, fromlist=["GLContext"]).GLContext)
+        ]
+    elif backend or not headless:
+        factories = [(backend or "default", lambda: mujoco.GLContext)]
     else:
         factories = [
             ("egl", lambda: __import__("mujoco.egl", fromlist=["GLContext"]).GLContext),
