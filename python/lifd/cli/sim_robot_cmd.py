@@ -1,5 +1,9 @@
 """``lifd sim-robot``: the simulated UR5e that speaks RTDE, until Ctrl-C.
 
+With ``--task FAMILY`` the arm lives in that family's tabletop world (episode ``--seed``;
+`lifd.control.sim_task`), commands its gripper through RTDE register 40 and serves the policy
+camera on ``--camera-port`` (`lifd.control.sim_camera`), which is what ``lifd deploy`` talks to.
+
 Also runnable on its own: ``python -m lifd.cli.sim_robot_cmd [options]``.
 """
 
@@ -14,7 +18,7 @@ import signal
 import sys
 import threading
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Literal
 
 from lifd.errors import ConfigError
 
@@ -44,7 +48,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     net.add_argument(
         "--script-ports", type=int, nargs="+", default=[30001, 30002, 30003], metavar="PORT"
     )
+    net.add_argument(
+        "--camera-port", type=int, default=30010, help="camera endpoint (with --task; 30010)"
+    )
     net.add_argument("--free-ports", action="store_true", help="let the OS pick every port")
+    task = parser.add_argument_group("task scene")
+    task.add_argument(
+        "--task",
+        default=None,
+        help="put the arm in a UR5e task world (OM, SA, HTR, LR) with a camera endpoint",
+    )
+    task.add_argument(
+        "--camera-size",
+        type=int,
+        nargs="+",
+        default=[112],
+        metavar="PX",
+        help="policy camera size: N (square) or W H (default 112)",
+    )
     sim = parser.add_argument_group("controller")
     sim.add_argument(
         "--frequency",
@@ -56,8 +77,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sim.add_argument(
         "--servoj",
         choices=["ideal", "dynamic"],
-        default="ideal",
-        help="ideal: the arm is the servoj reference; dynamic: computed-torque tracking",
+        default=None,
+        help="ideal: the arm is the servoj reference (default); dynamic: computed-torque "
+        "tracking (default and required with --task)",
     )
     sim.add_argument("--version", help="URControl version the 'v' request answers, e.g. 5.9.0.0")
     sim.add_argument("--boot-offset", type=float, default=100.0, help="controller clock start [s]")
@@ -94,7 +116,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     flt.add_argument("--estop-at", type=float, metavar="S")
     flt.add_argument("--script-never-runs", action="store_true")
     flt.add_argument("--program-stops-after", type=float, metavar="S")
-    flt.add_argument("--seed", type=int, default=0)
+    flt.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="the first episode's reset seed (with --task) and the jitter's random numbers",
+    )
     parser.add_argument("--log-level", default="WARNING", help="Python logging level")
     parser.add_argument(
         "--timing", action="store_true", help="print the tick timing (JSON) on exit"
@@ -140,9 +167,12 @@ def config_from_args(args: argparse.Namespace) -> Any:  # noqa: ANN401 - avoids 
         program_stops_after=args.program_stops_after,
         seed=args.seed,
     )
+    physics: Literal["ideal", "dynamic"] = args.servoj or ("dynamic" if args.task else "ideal")
+    if args.task and physics != "dynamic":
+        raise ConfigError("--task needs --servoj dynamic (objects only move under real physics)")
     controller = ControllerConfig(
         series=series_for_frequency(args.frequency),
-        physics=args.servoj,
+        physics=physics,
         boot_offset=args.boot_offset,
         version=version,
         rt_priority=args.rt_priority,
@@ -174,9 +204,25 @@ def run(args: argparse.Namespace) -> int:
         from lifd.control import sim_timing
 
         sim_timing.enable(args.timing_json)
-    server = SimServer(cfg)
+    task_sim: Any = None
+    if args.task:
+        from lifd.control.sim_task import TaskSimulator
+
+        size = args.camera_size
+        if len(size) not in (1, 2):
+            raise ConfigError(f"--camera-size takes N or W H, got {size}")
+        camera_port = 0 if args.free_ports else args.camera_port
+        task_sim = TaskSimulator(
+            cfg, args.task, args.seed, (size[0], size[-1]), camera_port=camera_port
+        )
+        server = task_sim.server
+    else:
+        server = SimServer(cfg)
     try:
-        server.start()
+        if task_sim is not None:
+            task_sim.start()
+        else:
+            server.start()
     except OSError as e:
         raise ConfigError(f"cannot listen: {e}") from e
     done = threading.Event()
@@ -191,7 +237,12 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"lifd sim-robot: {ctl.series.name} at {ctl.series.frequency:g} Hz, servoj {ctl.physics}, "
         f"URControl {'.'.join(map(str, ctl.controller_version))}; listening on {cfg.host}: "
-        f"rtde {p['rtde']} dashboard {p['dashboard']} script {scripts}",
+        f"rtde {p['rtde']} dashboard {p['dashboard']} script {scripts}"
+        + (
+            f" camera {task_sim.camera_port}; task {task_sim.scene.task} seed {args.seed}"
+            if task_sim is not None
+            else ""
+        ),
         flush=True,
     )
     try:
@@ -201,7 +252,10 @@ def run(args: argparse.Namespace) -> int:
         pass
     finally:
         timing = server.controller.timing()
-        server.close()
+        if task_sim is not None:
+            task_sim.close()
+        else:
+            server.close()
         if args.timing_json:
             sim_timing.write()
     if args.timing:

@@ -99,15 +99,17 @@ class Controller:
 
     Args:
         config: options; None uses the defaults (e-Series, ideal physics).
+        arm: the arm to drive; None builds the bare `SimArm` of ``config``. A task scene
+            (`lifd.control.sim_task`) passes the arm of its tabletop world.
     """
 
-    def __init__(self, config: ControllerConfig | None = None) -> None:
+    def __init__(self, config: ControllerConfig | None = None, arm: SimArm | None = None) -> None:
         self.config = cfg = config or ControllerConfig()
         if cfg.boot_offset < 40.0:
             raise ConfigError("boot_offset must be >= 40 s (URCL skips the first 40 s)")
         self.series = cfg.series
         self.tick_dt = cfg.series.tick
-        self.arm = SimArm(cfg.physics, cfg.q0)
+        self.arm = arm if arm is not None else SimArm(cfg.physics, cfg.q0)
         self.kinematics = self.arm.kinematics
         self.motion = MotionGenerator(self.arm.q, amax=cfg.servo_accel)
         n = self.tick_dt / self.arm.timestep

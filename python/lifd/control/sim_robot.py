@@ -556,8 +556,13 @@ class SimArm:
 
     Args:
         mode: ``"ideal"`` (kinematic) or ``"dynamic"`` (computed-torque tracking).
-        q0: (6,) initial joint angles [rad]; None is `HOME_Q`.
-        config: scene options (TCP offset, gripper, timestep).
+        q0: (6,) initial joint angles [rad]; None is `HOME_Q` (ignored with ``world``).
+        config: scene options (TCP offset, gripper, timestep); with ``world``, the options
+            that world was built from.
+        world: an already compiled scene holding this arm, ``(model, data, handles)``, e.g. a
+            task world of `lifd.envs.ur5e.world.TaskWorld` (`lifd.control.sim_task`); its
+            state is used as it is. Only ``"dynamic"`` steps the whole world (objects move);
+            ``"ideal"`` would leave them frozen, so a world requires ``"dynamic"``.
     """
 
     def __init__(
@@ -565,16 +570,23 @@ class SimArm:
         mode: PhysicsMode = "ideal",
         q0: VecLike | None = None,
         config: ur5e.UR5eConfig | None = None,
+        world: tuple[mujoco.MjModel, mujoco.MjData, ur5e.UR5eHandles] | None = None,
     ) -> None:
         if mode not in ("ideal", "dynamic"):
             raise ConfigError(f"physics mode must be 'ideal' or 'dynamic', not {mode!r}")
+        if world is not None and mode != "dynamic":
+            raise ConfigError("an arm in a task world needs physics mode 'dynamic'")
         self.mode: PhysicsMode = mode
         self.config = config or ur5e.UR5eConfig()
-        self.model, self.handles = ur5e.build_model(self.config)
-        self.data = mujoco.MjData(self.model)
+        if world is None:
+            self.model, self.handles = ur5e.build_model(self.config)
+            self.data = mujoco.MjData(self.model)
+        else:
+            self.model, self.data, self.handles = world
         self.timestep = float(self.model.opt.timestep)
         self.kinematics = Kinematics(self.config.resolved_tcp_offset())
-        ur5e.reset_home(self.model, self.data, self.handles, q0)
+        if world is None:
+            ur5e.reset_home(self.model, self.data, self.handles, q0)
         self._qadr = self.handles.qpos_adr
         self._dadr = self.handles.dof_adr
         self._torque: Vec = [0.0] * 6

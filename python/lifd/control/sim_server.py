@@ -149,12 +149,16 @@ class SimServer:
 
     Args:
         config: ports, controller and fault options; None: the defaults (real ports).
+        controller: the controller to serve; None builds one from ``config.controller`` (a
+            task scene, `lifd.control.sim_task`, passes one driving its world's arm).
     """
 
-    def __init__(self, config: ServerConfig | None = None) -> None:
+    def __init__(
+        self, config: ServerConfig | None = None, controller: Controller | None = None
+    ) -> None:
         self.config = config or ServerConfig()
         self.faults = self.config.faults
-        self.controller = Controller(self.config.controller)
+        self.controller = controller or Controller(self.config.controller)
         self.ports: dict[str, int] = {}
         self.loaded_program = ""
         self.silent_until = 0.0
