@@ -11,6 +11,7 @@ from lifd.cli import (
     config_cmd,
     data_cmd,
     demo,
+    deploy_cmd,
     diagnose_cmd,
     eval_cmd,
     sci_cmd,
@@ -36,6 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     data_cmd.register(sub)
     eval_cmd.register(sub)
     diagnose_cmd.register(sub)
+    deploy_cmd.register(sub)
     return parser
 
 
