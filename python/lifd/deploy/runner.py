@@ -330,8 +330,13 @@ def _summary(
     }
 
 
-def deploy(cfg: DeployConfig) -> DeployResult:
+def deploy(cfg: DeployConfig, policy: DeployPolicy | None = None) -> DeployResult:
     """Run ``cfg.episodes`` episodes of a policy on the robot (see the module docstring).
+
+    Args:
+        cfg: the options.
+        policy: a policy object to run instead of building ``cfg.policy`` (which then only
+            labels the run); its images are the camera's, at ``cfg.resolution`` if given.
 
     Returns:
         The `DeployResult`; ``<out>/deploy.json`` holds its summary and ``<out>/episodes``
@@ -355,15 +360,17 @@ def deploy(cfg: DeployConfig) -> DeployResult:
     task = str(camera.info["task"]) if isinstance(camera, SimCamera) else None
     store_path = out_dir / "episodes"
     try:
-        policy, side = build_policy(
-            cfg.policy,
-            simulated=simulated,
-            task=task,
-            rate=cfg.rate,
-            steps=cfg.steps,
-            device=cfg.device,
-            preset=cfg.preset,
-        )
+        side: int | None = None
+        if policy is None:
+            policy, side = build_policy(
+                cfg.policy,
+                simulated=simulated,
+                task=task,
+                rate=cfg.rate,
+                steps=cfg.steps,
+                device=cfg.device,
+                preset=cfg.preset,
+            )
         image_size = _resolution(cfg, camera, side)
         max_steps = _max_steps(cfg, task)
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -377,7 +384,11 @@ def deploy(cfg: DeployConfig) -> DeployResult:
                 _one_episode(cfg, camera, policy, recorder, image_size, max_steps, outcome)
             except LifdError as exc:
                 if index == 0 and outcome.steps == 0 and _is_connection(exc):
-                    raise  # nothing reachable: a set-up error, not a run result
+                    # nothing reachable: a set-up error, not a run result
+                    raise type(exc)(
+                        f"the robot at {cfg.robot} (RTDE port {cfg.rtde_port}, script port "
+                        f"{cfg.script_port}) cannot be reached: {exc}"
+                    ) from exc
                 error = exc
                 break
             finally:

@@ -67,7 +67,7 @@ def check_action(action: object, dim: int, step: int) -> FloatArray:
 
 def next_boundary(t_start: float, dt: float, after: float) -> float:
     """The first time ``t_start + n * dt`` (integer n >= 1) strictly later than ``after``."""
-    n = max(1, math.floor((after - t_start) / dt) + 1)
+    n = max(1, math.floor((after - t_start) / dt + 1e-9) + 1)  # 1e-9: 0.3 / 0.1 < 3
     return t_start + n * dt
 
 
