@@ -249,22 +249,10 @@ def test_deploy_and_eval_agree_within_their_standard_errors(sim, tmp_path):
     )  # fmt: skip
     assert p.returncode == 0, p.stderr
     report = json.loads((tmp_path / "eval" / "eval.json").read_text())
-    text = json.dumps(report)
-    assert '"OM"' in text
-    ev = _task_success(report, "OM")
+    (group,) = [g for g in report["groups"] if g["method"] == "expert"]
+    ev = group["tasks"]["OM"]["success"]
     se = (dep["se"] or 0.0) + (ev["se"] or 0.0)
     assert abs(dep["mean"] - ev["mean"]) <= se + 1e-9, (dep, ev)
-
-
-def _task_success(report: dict, task: str) -> dict:
-    """The ``{"mean", "se"}`` of ``task`` somewhere in an eval.json."""
-    stack = [report]
-    while stack:
-        node = stack.pop()
-        if isinstance(node, dict):
-            if task in node and isinstance(node[task], dict) and "mean" in node[task]:
-                return node[task]
-            stack.extend(node.values())
-        elif isinstance(node, list):
-            stack.extend(node)
-    raise AssertionError(f"no success of {task} in {report}")
+    # the very same episodes: eval's reset seeds are deploy's
+    seeds = [r["episode_seed"] for r in report["rollouts"]]
+    assert seeds == [episode_seed(0, "OM", i) for i in range(int(n))]
