@@ -70,8 +70,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     robot.add_argument(
         "--silence-fault",
         type=float,
-        default=3.0,
-        help="stream gap [periods] that faults the loop (3; raise for a loaded simulator)",
+        default=None,
+        help="stream gap [periods] that faults the loop (default 3 on a real robot, 50 "
+        "against the simulator)",
     )
     robot.add_argument(
         "--no-gripper", action="store_true", help="no gripper channel (RTDE register 40)"
@@ -144,8 +145,8 @@ def run(args: argparse.Namespace) -> int:
     print(json.dumps(result.summary, indent=1))
     if result.error is not None:
         print(
-            f"lifd deploy: error: {result.error} (the arm was stopped; "
-            f"{len(result.episodes)} episode(s) recorded in {result.summary['store']})",
+            f"lifd deploy: error: {result.error} -- run stopped, arm stopped; "
+            f"{result.summary['stored_episodes']} episode(s) in {result.summary['store']}",
             file=sys.stderr,
         )
         return 1

@@ -49,6 +49,8 @@ __all__ = ["DeployConfig", "DeployResult", "EpisodeOutcome", "deploy"]
 
 ACTION_DIM = 7
 REAL_MAX_STEPS = 300
+SIM_SILENCE_FAULT = 50.0
+"""Stream-gap fault threshold [periods] against the simulator (see `DeployConfig`)."""
 
 
 @dataclass(frozen=True)
@@ -74,8 +76,9 @@ class DeployConfig:
             simulator's camera, else 112 x 112).
         instruction: the instruction on a real camera (the simulator gives its own).
         steps, device, preset: J, torch device and expected preset of a checkpoint.
-        silence_fault: control-loop stream gap [periods] that faults (raise it only for the
-            simulator on a loaded machine).
+        silence_fault: control-loop stream gap [periods] that faults; None: 3 on a real
+            robot, `SIM_SILENCE_FAULT` against the simulator (a Python process whose ticks
+            run late on a loaded host, which a real arm's 3 periods would rightly fault).
         progress: show a progress bar.
     """
 
@@ -99,7 +102,7 @@ class DeployConfig:
     steps: int | None = None
     device: str = "cpu"
     preset: str | None = None
-    silence_fault: float = 3.0
+    silence_fault: float | None = None
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -117,7 +120,7 @@ class DeployConfig:
             raise ConfigError(f"--max-steps must be a positive integer, got {m!r}")
         if not (math.isfinite(self.exec_latency) and 0 <= self.exec_latency < 1 / self.rate):
             raise ConfigError(f"--exec-latency must be in [0, 1 / rate) s, got {self.exec_latency}")
-        if self.silence_fault < 2.0:
+        if self.silence_fault is not None and not self.silence_fault >= 2.0:
             raise ConfigError(f"--silence-fault must be >= 2 periods, got {self.silence_fault}")
 
 
@@ -400,9 +403,12 @@ def deploy(cfg: DeployConfig, policy: DeployPolicy | None = None) -> DeployResul
             bar.close()
     finally:
         camera.close()
+        stored = 0
         if recorder is not None:
+            stored = recorder.episodes
             recorder.close()
     summary = _summary(cfg, task, episodes, str(store_path), error)
+    summary["stored_episodes"] = stored
     _write_json(out_dir / "deploy.json", summary)
     return DeployResult(episodes, summary, error)
 
@@ -450,7 +456,7 @@ def _one_episode(
             rtde_port=cfg.rtde_port,
             script_port=cfg.script_port,
             dashboard_port=cfg.dashboard_port,
-            silence_fault=cfg.silence_fault,
+            silence_fault=_silence_fault(cfg, camera),
         ) as robot:
             try:
                 if cfg.gripper:
@@ -480,6 +486,12 @@ def _one_episode(
             dropped_actions=outcome.counters.dropped,
             rescheduled_steps=outcome.counters.rescheduled,
         )
+
+
+def _silence_fault(cfg: DeployConfig, camera: CameraSource) -> float:
+    if cfg.silence_fault is not None:
+        return cfg.silence_fault
+    return SIM_SILENCE_FAULT if isinstance(camera, SimCamera) else 3.0
 
 
 def _progress(cfg: DeployConfig, max_steps: int) -> Any:  # noqa: ANN401 - a tqdm bar or None
