@@ -37,7 +37,9 @@ from lifd.envs.ur5e.model import GRIPPER_MAX_WIDTH
 from lifd.errors import ConfigError
 
 if TYPE_CHECKING:
+    from lifd.control.sim_camera import CameraServer
     from lifd.control.sim_controller import Controller
+    from lifd.control.sim_server import ServerConfig
     from lifd.control.sim_state import Snapshot
     from lifd.envs.render import RGBDRenderer
 
@@ -247,7 +249,7 @@ class TaskSimulator:
 
     def __init__(
         self,
-        config: Any,  # noqa: ANN401 - a ServerConfig (imported lazily: sim_server imports us)
+        config: ServerConfig,
         task: str,
         seed: int = 0,
         image_size: tuple[int, int] = (112, 112),
@@ -265,7 +267,7 @@ class TaskSimulator:
         self.scene.attach(controller)
         self.server = SimServer(config, controller=controller)
         self._camera_port = camera_port
-        self.camera: Any = None
+        self.camera: CameraServer | None = None
 
     @property
     def camera_port(self) -> int:
@@ -305,7 +307,7 @@ class TaskSimulator:
         self.close()
 
 
-def with_task_physics(config: Any) -> Any:  # noqa: ANN401 - ServerConfig in, ServerConfig out
+def with_task_physics(config: ServerConfig) -> ServerConfig:
     """The same `ServerConfig` with ``dynamic`` physics (what a task scene needs)."""
     from dataclasses import replace
 

@@ -12,7 +12,9 @@ waypoints into a jerk-limited 125 Hz joint stream over RTDE. Pieces, one module 
 * `lifd.deploy.policies`: checkpoint folders (checked before loading), ``hold``, and against
   the simulator ``expert`` (on a mirror of the simulator's world) and ``random``;
 * `lifd.deploy.recorder`: every episode into an episode store, committed per episode;
-* `lifd.deploy.runner`: the loop, its stop-on-every-exit-path handling and the summary.
+* `lifd.deploy.options`: `DeployConfig`, the flags, checked;
+* `lifd.deploy.runner`: the loop and its stop-on-every-exit-path handling;
+* `lifd.deploy.report`: per-episode outcomes and the JSON summary.
 
 The simulator side is `lifd.control.sim_task` (``lifd sim-robot --task``).
 """

@@ -29,9 +29,8 @@ is committed.
 from __future__ import annotations
 
 import contextlib
-import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -40,150 +39,17 @@ import numpy as np
 from lifd.control.robot import ControlLimits, RobotFaultError, UR5eController
 from lifd.deploy.camera import CameraSource, SimCamera, fit_image, open_camera
 from lifd.deploy.gripper import Gripper, NoGripper, RtdeGripper
+from lifd.deploy.options import SIM_SILENCE_FAULT, DeployConfig
 from lifd.deploy.policies import DeployPolicy, build_policy
 from lifd.deploy.recorder import DeployRecorder
-from lifd.deploy.timing import StepCounters, check_action, stamp_actions
-from lifd.errors import ConfigError, InvalidInputError, LifdError, NonFiniteError
+from lifd.deploy.report import DeployResult, EpisodeOutcome, summarize, write_json
+from lifd.deploy.timing import check_action, stamp_actions
+from lifd.errors import InvalidInputError, LifdError, NonFiniteError
 
 __all__ = ["DeployConfig", "DeployResult", "EpisodeOutcome", "deploy"]
 
 ACTION_DIM = 7
 REAL_MAX_STEPS = 300
-SIM_SILENCE_FAULT = 50.0
-"""Stream-gap fault threshold [periods] against the simulator (see `DeployConfig`)."""
-
-
-@dataclass(frozen=True)
-class DeployConfig:
-    """Options of ``lifd deploy`` (the CLI's flags, same names).
-
-    Attributes:
-        policy: ``hold``, ``expert``, ``random`` or a checkpoint folder.
-        camera: ``sim://HOST:PORT`` or ``opencv:INDEX``.
-        robot: the controller's host.
-        rtde_port, script_port, dashboard_port: its ports.
-        out: output folder (``episodes/`` store, ``deploy.json``).
-        episodes: episodes to run.
-        max_steps: actions per episode (None: the task's ``MAX_STEPS`` at ``rate``; 300 on a
-            real camera).
-        rate: policy rate [Hz], 5-15.
-        seed: base seed of the episodes' reset seeds (simulator).
-        frequency: control-loop rate [Hz] (RTDE output rate).
-        action_offset: steps between an observation and its first action.
-        exec_latency: an action must be due at least this far ahead to be sent [s].
-        gripper: command the gripper over RTDE register 40 (else no gripper channel).
-        resolution: (W, H) of the policy image (None: the checkpoint's side, else the
-            simulator's camera, else 112 x 112).
-        instruction: the instruction on a real camera (the simulator gives its own).
-        steps, device, preset: J, torch device and expected preset of a checkpoint.
-        silence_fault: control-loop stream gap [periods] that faults; None: 3 on a real
-            robot, `SIM_SILENCE_FAULT` against the simulator (a Python process whose ticks
-            run late on a loaded host, which a real arm's 3 periods would rightly fault).
-        progress: show a progress bar.
-    """
-
-    policy: str
-    camera: str = "sim://127.0.0.1:30010"
-    robot: str = "127.0.0.1"
-    rtde_port: int = 30004
-    script_port: int = 30003
-    dashboard_port: int = 29999
-    out: str = "runs/deploy"
-    episodes: int = 1
-    max_steps: int | None = None
-    rate: float = 10.0
-    seed: int = 0
-    frequency: float = 125.0
-    action_offset: int = 1
-    exec_latency: float = 0.01
-    gripper: bool = True
-    resolution: tuple[int, int] | None = None
-    instruction: str | None = None
-    steps: int | None = None
-    device: str = "cpu"
-    preset: str | None = None
-    silence_fault: float | None = None
-    progress: bool = True
-
-    def __post_init__(self) -> None:
-        """Check the numbers (raises `lifd.errors.ConfigError` naming the flag)."""
-        if not 5.0 <= self.rate <= 15.0:
-            raise ConfigError(f"--rate must be in [5, 15] Hz, got {self.rate}")
-        for name, low in (("episodes", 1), ("seed", 0), ("action_offset", 0)):
-            v: object = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise ConfigError(
-                    f"--{name.replace('_', '-')} must be an integer >= {low}, got {v!r}"
-                )
-        m: object = self.max_steps
-        if m is not None and (isinstance(m, bool) or not isinstance(m, int) or m < 1):
-            raise ConfigError(f"--max-steps must be a positive integer, got {m!r}")
-        if not (math.isfinite(self.exec_latency) and 0 <= self.exec_latency < 1 / self.rate):
-            raise ConfigError(f"--exec-latency must be in [0, 1 / rate) s, got {self.exec_latency}")
-        if self.silence_fault is not None and not self.silence_fault >= 2.0:
-            raise ConfigError(f"--silence-fault must be >= 2 periods, got {self.silence_fault}")
-
-
-@dataclass
-class EpisodeOutcome:
-    """How one episode went.
-
-    Attributes:
-        index: episode number in the run.
-        seed: the simulator's reset seed (None on a real camera).
-        success: the simulator's success flag at the last frame (False on a real camera).
-        failed: the simulator's failure flag.
-        steps: actions taken.
-        outcome: ``success``, ``failed``, ``step_limit`` or ``error``.
-        error: the error's text, if any.
-        counters: the scheduling totals.
-        loop: the control loop's `RobotStats` as a dict.
-        rejected: waypoints the controller refused (unreachable poses), skipped.
-    """
-
-    index: int
-    seed: int | None
-    success: bool = False
-    failed: bool = False
-    steps: int = 0
-    outcome: str = "step_limit"
-    error: str | None = None
-    counters: StepCounters = field(default_factory=StepCounters)
-    loop: dict[str, Any] = field(default_factory=dict)
-    rejected: int = 0
-
-    def to_json(self) -> dict[str, Any]:
-        """JSON-ready fields (the scheduling totals flattened in)."""
-        return {
-            "index": self.index,
-            "seed": self.seed,
-            "success": self.success,
-            "failed": self.failed,
-            "steps": self.steps,
-            "outcome": self.outcome,
-            "error": self.error,
-            "rejected_waypoints": self.rejected,
-            **self.counters.to_json(),
-            "loop": {
-                k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                for k, v in self.loop.items()
-            },
-        }
-
-
-@dataclass
-class DeployResult:
-    """A deploy run's outcome.
-
-    Attributes:
-        episodes: one `EpisodeOutcome` per episode run (an episode cut by an error included).
-        summary: the JSON summary (also written to ``<out>/deploy.json``).
-        error: the error that ended the run early, if any.
-    """
-
-    episodes: list[EpisodeOutcome]
-    summary: dict[str, Any]
-    error: LifdError | None = None
 
 
 def _clip_target(action: np.ndarray[Any, Any], limits: ControlLimits) -> np.ndarray[Any, Any]:
@@ -300,39 +166,6 @@ def _max_steps(cfg: DeployConfig, task: str | None) -> int:
     return max(1, round(MAX_STEPS[task] * cfg.rate / 10.0))  # type: ignore[index]
 
 
-def _summary(
-    cfg: DeployConfig,
-    task: str | None,
-    episodes: list[EpisodeOutcome],
-    store: str,
-    error: LifdError | None,
-) -> dict[str, Any]:
-    from lifd.eval.stats import task_stat
-
-    judged = [e for e in episodes if e.outcome != "error"]
-    success = task_stat([(0, float(e.success)) for e in judged]) if judged else None
-    totals = StepCounters()
-    for e in episodes:
-        totals.merge(e.counters)
-    return {
-        "policy": cfg.policy,
-        "task": task,
-        "camera": cfg.camera,
-        "robot": f"{cfg.robot}:{cfg.rtde_port}",
-        "rate": cfg.rate,
-        "frequency": cfg.frequency,
-        "base_seed": cfg.seed,
-        "episodes": len(episodes),
-        "success": success.to_json() if success is not None else None,
-        "success_text": success.text() + " %" if success is not None else None,
-        "scheduling": totals.to_json(),
-        "rejected_waypoints": sum(e.rejected for e in episodes),
-        "per_episode": [e.to_json() for e in episodes],
-        "store": store,
-        "error": None if error is None else f"{type(error).__name__}: {error}",
-    }
-
-
 def deploy(cfg: DeployConfig, policy: DeployPolicy | None = None) -> DeployResult:
     """Run ``cfg.episodes`` episodes of a policy on the robot (see the module docstring).
 
@@ -407,9 +240,9 @@ def deploy(cfg: DeployConfig, policy: DeployPolicy | None = None) -> DeployResul
         if recorder is not None:
             stored = recorder.episodes
             recorder.close()
-    summary = _summary(cfg, task, episodes, str(store_path), error)
+    summary = summarize(cfg, task, episodes, str(store_path), error)
     summary["stored_episodes"] = stored
-    _write_json(out_dir / "deploy.json", summary)
+    write_json(out_dir / "deploy.json", summary)
     return DeployResult(episodes, summary, error)
 
 
@@ -500,12 +333,3 @@ def _progress(cfg: DeployConfig, max_steps: int) -> Any:  # noqa: ANN401 - a tqd
     from tqdm import tqdm
 
     return tqdm(total=cfg.episodes, desc=f"deploy {cfg.policy}", unit="episode")
-
-
-def _write_json(path: Path, data: dict[str, Any]) -> None:
-    import json
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(data, indent=1, allow_nan=False) + "\n", encoding="utf-8")
-    tmp.replace(path)
