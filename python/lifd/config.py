@@ -355,6 +355,10 @@ class TeacherConfig(ConfigSection):
     num_heads: int = 8
     # Hidden width of the online predictor MLP h_phi (ours, BYOL-style).
     predictor_hidden: int = 512
+    # Amplitude of the fixed patch-position code added to the cross-attention keys (ours; 0 turns
+    # it off). Without it the queries' attention over all view tokens starts uniform and S*
+    # loses where objects are (measured; see lifd.look.teacher).
+    key_position_scale: float = 10.0
     # Training views, anchor (the policy camera) first; n = len(view_names) = 7 (paper
     # appendix B). Subsets always contain the anchor; curriculum level k adds k - 1 support views
     # (paper eq. 13).
@@ -383,6 +387,7 @@ class TeacherConfig(ConfigSection):
         self._require(
             len(set(self.view_names)) == len(self.view_names), "view_names", "must be unique"
         )
+        self._non_negative("key_position_scale")
         self._require(0.0 < self.ema_beta_start < 1.0, "ema_beta_start", "must be in (0, 1)")
         self._require(0.0 < self.ema_beta_end < 1.0, "ema_beta_end", "must be in (0, 1)")
         self._require(
@@ -417,6 +422,9 @@ class ImagineConfig(ConfigSection):
     memory_heads: int = 8
     # Width of the sinusoidal flow-time features fed to f_time (ours).
     time_embed_dim: int = 256
+    # Amplitude of the fixed patch-position code added to both FiLM streams' projections, so
+    # AGCA's keys know where each token sits (ours; 0 turns it off; see lifd.imagine.fusion).
+    position_scale: float = 1.0
     # Condition dropout: with this probability C is replaced by a learned null condition
     # (DESIGN: 0.1).
     p_drop: float = 0.1
@@ -441,7 +449,7 @@ class ImagineConfig(ConfigSection):
         )
         self._require(self.time_embed_dim % 2 == 0, "time_embed_dim", "must be even (sin, cos)")
         self._require(0.0 <= self.p_drop < 1.0, "p_drop", "must be in [0, 1)")
-        self._non_negative("cfg_weight")
+        self._non_negative("cfg_weight", "position_scale")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -195,7 +195,9 @@ def test_no_memory_ignores_memory_and_no_anchor_ignores_the_view():
     u = torch.rand(2)
     temb = full.time(u)
     g_vis, b_vis, _, _ = full.fusion.film_params(temb)
-    film_vis = (1 + g_vis[:, None]) * full.fusion.proj_vis(lst) + b_vis[:, None]
+    film_vis = (1 + g_vis[:, None]) * (full.fusion.proj_vis(lst) + full.fusion.position) + b_vis[
+        :, None
+    ]
     torch.testing.assert_close(ablated.fusion(lst, readout, u, temb), film_vis)
 
 
@@ -276,3 +278,40 @@ def test_tiny_overfit_lowers_the_loss_and_samples_approach_the_targets():
     cos_wrong = F.cosine_similarity(out, targets.roll(1, dims=0), dim=-1).mean()
     assert float(cos) > 0.5, float(cos)
     assert float(cos) > float(cos_wrong) + 0.4
+
+
+def test_position_code_tells_the_condition_where_each_token_is():
+    model = make()
+    lst, readout = randn(1, N, D), randn(1, N, D, seed=1)
+    moved = (lst.roll(3, dims=1), readout.roll(3, dims=1))
+    proj = model.fusion.project(lst, readout)
+    proj_moved = model.fusion.project(*moved)
+    assert proj.vis is not None
+    assert proj_moved.vis is not None
+    # Content moves with the tokens, the code stays with the positions.
+    code = model.fusion.position
+    assert float(code.abs().max()) > 0.1
+    torch.testing.assert_close(proj_moved.vis - code, (proj.vis - code).roll(3, dims=1))
+    off = make(
+        dataclasses.replace(BASE, imagine=dataclasses.replace(BASE.imagine, position_scale=0.0))
+    )
+    assert float(off.fusion.position.abs().max()) == 0.0
+
+
+def test_target_statistics_scale_the_flow_and_travel_with_the_weights():
+    model = make()
+    targets = 3.0 + 0.1 * randn(16, M, D, seed=7)
+    model.set_target_statistics(targets)
+    scaled = model.to_flow_space(targets)
+    assert float(scaled.mean(0).abs().max()) < 1e-4
+    assert float(scaled.pow(2).mean().sqrt()) == pytest.approx(1.0, rel=1e-4)
+    torch.testing.assert_close(model.from_flow_space(scaled), targets)
+    # Samples come back in the teacher's space: near the targets' mean, not near zero.
+    out = model.sample(context(model), 3, generator=gen(0))
+    assert float(out.mean()) == pytest.approx(3.0, abs=0.5)
+    again = make(seed=1)
+    again.load_state_dict(model.state_dict())
+    torch.testing.assert_close(again.target_mean, model.target_mean)
+    torch.testing.assert_close(again.target_scale, model.target_scale)
+    with pytest.raises(InvalidInputError, match="2 finite targets"):
+        model.set_target_statistics(targets[:1])

@@ -16,6 +16,7 @@ from lifd.look.teacher import (
     cosine_distance,
     curriculum_level,
     ema_beta,
+    patch_position_code,
     sample_subsets,
 )
 
@@ -162,3 +163,34 @@ def test_distillation_improves_agreement_without_collapse():
     assert after < 0.5 * before
     assert metrics["scene_std"] > 0.02
     assert metrics["effective_rank"] > 4
+
+
+def test_patch_position_code_tells_every_patch_apart():
+    code = patch_position_code(64, D)  # an 8 x 8 grid
+    assert code.shape == (64, D)
+    assert float(code.abs().max()) <= 1.0
+    distances = torch.cdist(code, code) + torch.eye(64) * 1e3
+    assert float(distances.min()) > 0.1  # no two patches share a code
+    line = patch_position_code(5, D)  # not a square: one row
+    assert line.shape == (5, D)
+    assert float((torch.cdist(line, line) + torch.eye(5) * 1e3).min()) > 0.1
+
+
+def test_key_position_code_makes_the_aggregator_see_where_tokens_are():
+    x = torch.randn(2, 2, 64, D, generator=torch.Generator().manual_seed(3))
+    moved = x.roll(5, dims=2)  # the same tokens at other patch positions
+    blind = SceneAggregator(D, CFG.num_queries, CFG.depth, CFG.num_heads, 0.0)
+    torch.testing.assert_close(blind(x), blind(moved), atol=1e-5, rtol=1e-5)
+    seeing = SceneAggregator(D, CFG.num_queries, CFG.depth, CFG.num_heads, 10.0)
+    seeing.load_state_dict(blind.state_dict())
+    assert not torch.allclose(seeing(x), seeing(moved), atol=1e-3)
+
+
+def test_key_position_code_reaches_the_keys_only():
+    # Every token the same: whatever the attention weights, each value is the same vector, so
+    # a code that stays out of the values cannot change the output.
+    same = torch.randn(D).expand(2, 3, 64, D)
+    blind = SceneAggregator(D, CFG.num_queries, CFG.depth, CFG.num_heads, 0.0)
+    seeing = SceneAggregator(D, CFG.num_queries, CFG.depth, CFG.num_heads, 10.0)
+    seeing.load_state_dict(blind.state_dict())
+    torch.testing.assert_close(seeing(same), blind(same), atol=1e-5, rtol=1e-5)

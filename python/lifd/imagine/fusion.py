@@ -18,6 +18,12 @@ Our readings (DESIGN.md §2-3):
 - Ablations act through alpha's bounds (:attr:`lifd.config.LifdConfig.alpha_bounds`):
   ``no_anchor`` gives alpha = 0 (AGCA sees memory only), ``no_memory`` alpha = 1 (current view
   only). The stream whose weight is identically 0 is not evaluated at all.
+- Both streams' projections get the same fixed patch-position code
+  (:func:`lifd.look.teacher.patch_position_code` times ``position_scale``): ``P_x = W_x A_x +
+  s * pos``. The AGCA keys of the DiT are otherwise permutation-blind over the N tokens (the
+  encoder's tokens carry position only through RoPE), and the teacher's targets are spatial (its
+  keys carry the same code), so the scene tokens could not say where an object is. Inside the
+  projections it is exact under every blending path below (a constant of each ``P_x``).
 - Condition dropout (p_drop) replaces the whole condition ``C_t(u)`` of a dropped sample by one
   learned null condition ``C_null`` (N, d), shared by all samples and all u. Because it depends
   on neither u nor the observation, the sampler computes its AGCA keys and values once.
@@ -35,6 +41,7 @@ from torch import Tensor, nn
 
 from lifd.errors import ShapeError
 from lifd.imagine._shapes import check_batch_vector, check_tokens
+from lifd.look.teacher import patch_position_code
 
 __all__ = ["ConditionFusion", "FusionCoefficients", "StreamProjections"]
 
@@ -67,10 +74,16 @@ class ConditionFusion(nn.Module):
         time_dim: width of the time features that feed the FiLM head.
         alpha_bounds: ``(alpha_min, alpha_max)`` after the ablations, with
             ``0 <= alpha_min <= alpha_max <= 1``.
+        position_scale: amplitude of the patch-position code added to both projections (0: none).
     """
 
     def __init__(
-        self, dim: int, num_tokens: int, time_dim: int, alpha_bounds: tuple[float, float]
+        self,
+        dim: int,
+        num_tokens: int,
+        time_dim: int,
+        alpha_bounds: tuple[float, float],
+        position_scale: float = 0.0,
     ) -> None:
         super().__init__()
         lo, hi = (float(a) for a in alpha_bounds)
@@ -87,6 +100,13 @@ class ConditionFusion(nn.Module):
         nn.init.normal_(self.film.weight, std=0.02)
         nn.init.zeros_(self.film.bias)
         self.null = nn.Parameter(torch.randn(num_tokens, dim) * 0.02)
+        code = position_scale * patch_position_code(num_tokens, dim)
+        self.position: Tensor
+        self.register_buffer("position", code, persistent=False)
+
+    def _project(self, proj: nn.Module, tokens: Tensor) -> Tensor:
+        out: Tensor = proj(tokens) + self.position.to(tokens.dtype)
+        return out
 
     @property
     def uses_vis(self) -> bool:
@@ -126,9 +146,9 @@ class ConditionFusion(nn.Module):
         vis: Tensor | None = None
         mem: Tensor | None = None
         if self.uses_vis:
-            vis = (1.0 + g_vis[:, None]) * self.proj_vis(lst) + b_vis[:, None]  # FiLM_vis(T_t)
+            vis = (1.0 + g_vis[:, None]) * self._project(self.proj_vis, lst) + b_vis[:, None]
         if self.uses_mem:
-            mem = (1.0 + g_mem[:, None]) * self.proj_mem(readout) + b_mem[:, None]
+            mem = (1.0 + g_mem[:, None]) * self._project(self.proj_mem, readout) + b_mem[:, None]
         if mem is None:
             assert vis is not None  # alpha == 1 here, and the bounds keep one stream in use
             return vis
@@ -148,8 +168,8 @@ class ConditionFusion(nn.Module):
         """
         self._check_inputs(lst, readout)
         return StreamProjections(
-            self.proj_vis(lst) if self.uses_vis else None,
-            self.proj_mem(readout) if self.uses_mem else None,
+            self._project(self.proj_vis, lst) if self.uses_vis else None,
+            self._project(self.proj_mem, readout) if self.uses_mem else None,
         )
 
     def coefficients(self, u: Tensor, temb: Tensor) -> FusionCoefficients:

@@ -22,6 +22,13 @@ bounds (see :mod:`lifd.imagine.fusion`); ``no_cfg`` sets the default guidance we
 skips the unconditional pass (training keeps condition dropout); ``film_only`` replaces the flow
 by :class:`~lifd.imagine.flow.FilmReadout`: ``loss`` is the readout's MSE to ``S*_t`` and
 ``sample`` returns the readout (steps, guidance and noise do not apply).
+
+Target scaling (ours; the paper is silent): the flow runs on ``(S* - mu) / sigma`` with ``mu``
+the (M, d) mean of the training targets and ``sigma`` one scalar, their spread around it
+(:meth:`Imagine.set_target_statistics`; identity until set), and ``sample`` maps back. The
+teacher's tokens differ between scenes by far less than the unit noise the flow starts from
+(measured on the demo's OM data: 0.16 per channel), so unscaled, a few hundred CPU steps
+left the samples' noise three times larger than the scene signal and the policy saw noise.
 """
 
 from __future__ import annotations
@@ -91,10 +98,41 @@ class Imagine(nn.Module):
         self.film_only = config.ablation.film_only
         self.memory = TokenMemory(d, self.num_tokens, cfg.memory_heads)
         self.time = TimeEmbedding(cfg.time_embed_dim, d)
-        self.fusion = ConditionFusion(d, self.num_tokens, d, config.alpha_bounds)
+        self.fusion = ConditionFusion(
+            d, self.num_tokens, d, config.alpha_bounds, cfg.position_scale
+        )
         transformer = DiT(d, m, cfg.dit_depth, cfg.dit_heads, cfg.mlp_ratio, d)
         self.dit: DiT | None = None if self.film_only else transformer
         self.readout: FilmReadout | None = FilmReadout(transformer) if self.film_only else None
+        self.target_mean: Tensor
+        self.target_scale: Tensor
+        self.register_buffer("target_mean", torch.zeros(m, d))
+        self.register_buffer("target_scale", torch.ones(()))
+
+    @torch.no_grad()
+    def set_target_statistics(self, targets: Tensor) -> None:
+        """Scale the flow's space from training targets (see the module docstring).
+
+        Args:
+            targets: (S, M, d) teacher targets ``S*`` of the training set, S >= 2.
+        """
+        check_tokens(
+            "targets", targets, tokens=self.num_scene_tokens, dim=self.dim, tokens_symbol="M"
+        )
+        if targets.shape[0] < 2 or not bool(torch.isfinite(targets).all()):
+            raise InvalidInputError("target statistics need >= 2 finite targets")
+        t = targets.to(self.target_mean.device, torch.float64)
+        mean = t.mean(0)
+        self.target_mean.copy_(mean)
+        self.target_scale.copy_((t - mean).pow(2).mean().sqrt().clamp(min=1e-6))
+
+    def to_flow_space(self, target: Tensor) -> Tensor:
+        """(..., M, d) teacher-space tokens to the flow's scaled space: ``(S - mu) / sigma``."""
+        return (target - self.target_mean.to(target.dtype)) / self.target_scale.to(target.dtype)
+
+    def from_flow_space(self, x: Tensor) -> Tensor:
+        """(..., M, d) flow-space tokens back to the teacher's space: ``mu + sigma x``."""
+        return torch.addcmul(self.target_mean.to(x.dtype), x, self.target_scale.to(x.dtype))
 
     # ------------------------------------------------------------------------------------------
     # Memory (once per environment step)
@@ -161,6 +199,7 @@ class Imagine(nn.Module):
         check_tokens(
             "target", target, tokens=self.num_scene_tokens, dim=self.dim, batch=b, tokens_symbol="M"
         )
+        target = self.to_flow_space(target)
         if self.readout is not None:
             return F.mse_loss(self._film_readout(lst, readout), target)
         assert self.dit is not None
@@ -223,6 +262,7 @@ class Imagine(nn.Module):
             else:
                 x0 = self._start_noise(b, context.lst, generator, noise)
                 out = self._sample_fast(context, x0, j_steps, w)
+            out = self.from_flow_space(out)
         return out.clone()
 
     def sample_naive(
@@ -249,6 +289,7 @@ class Imagine(nn.Module):
             else:
                 x0 = self._start_noise(b, context.lst, generator, noise)
                 out = self._sample_naive(context, x0, j_steps, w)
+            out = self.from_flow_space(out)
         return out.clone()
 
     def _sample_fast(self, context: ImagineContext, x0: Tensor, j_steps: int, w: float) -> Tensor:

@@ -12,6 +12,15 @@ Our readings, where the paper leaves room (DESIGN.md §2):
 - The view tokens get a learned *view-type* embedding, one vector for the anchor and one for the
   support views, so that the queries can tell the shared anchor (the "common visual reference")
   from support views; the tokens of one subset are concatenated into one key/value sequence.
+- The *keys* (not the values) of the cross-attention also get a fixed sine-cosine code of each
+  token's patch position in its view (:func:`patch_position_code`, scaled by
+  ``key_position_scale``). VGGT-style tokens carry position only through RoPE inside the encoder,
+  so without it a query's attention over the K x N view tokens starts close to uniform and its
+  output is a global average in which one object's few patches vanish under the whole image's
+  lighting. We measured this on the demo's OM data (60 demos, tiny preset): a ridge probe of the
+  block's position from S* was no better than predicting the mean (x/y error 5.0/9.0 cm vs
+  4.2/7.8 cm), from the anchor view's LST 2.4/3.8 cm; with the key code (scale 10) 3.3/4.0 cm.
+  Values stay position-free, so the tokens' content is the views' content.
 - ``D`` is the mean over the M token pairs of ``1 - cos``; the loss is
   ``D(h(S_online(C_A)), sg S_target(C_B)) + D(h(S_online(C_B)), sg S_target(C_A))``.
 - EMA ``phi' <- beta phi' + (1 - beta) phi`` with ``beta`` rising from ``ema_beta_start`` to
@@ -42,6 +51,7 @@ __all__ = [
     "cosine_distance",
     "curriculum_level",
     "ema_beta",
+    "patch_position_code",
     "sample_subsets",
 ]
 
@@ -58,12 +68,19 @@ class _MultiHeadAttention(nn.Module):
         self.kv = nn.Linear(dim, 2 * dim)
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x: Tensor, context: Tensor) -> Tensor:
-        """Attend from (B, Nq, d) queries to (B, Nk, d) context; returns (B, Nq, d)."""
+    def forward(self, x: Tensor, context: Tensor, key_code: Tensor | None = None) -> Tensor:
+        """Attend from (B, Nq, d) queries to (B, Nk, d) context; returns (B, Nq, d).
+
+        ``key_code`` (Nk, d), when given, is added to the context before the key projection
+        only (the values do not see it).
+        """
         b, nq, d = x.shape
         h = self.num_heads
         q = self.q(x).reshape(b, nq, h, d // h).transpose(1, 2)  # (B, h, Nq, d/h)
-        k, v = self.kv(context).reshape(b, -1, 2, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)
+        kv = self.kv(context)
+        if key_code is not None:
+            kv = kv + F.pad(F.linear(key_code, self.kv.weight[:d]), (0, d))
+        k, v = kv.reshape(b, -1, 2, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)
         out = attention(q, k, v).transpose(1, 2).reshape(b, nq, d)
         projected: Tensor = self.proj(out)
         return projected
@@ -79,9 +96,9 @@ class _AggregationBlock(nn.Module):
         self.norm_self = nn.LayerNorm(dim)
         self.self_attn = _MultiHeadAttention(dim, num_heads)
 
-    def forward(self, queries: Tensor, views: Tensor) -> Tensor:
-        """Update (B, M, d) queries from (B, K, d) view tokens."""
-        u = queries + self.cross(self.norm_cross(queries), views)
+    def forward(self, queries: Tensor, views: Tensor, key_code: Tensor | None = None) -> Tensor:
+        """Update (B, M, d) queries from (B, K, d) view tokens (``key_code``: (K, d) or None)."""
+        u = queries + self.cross(self.norm_cross(queries), views, key_code)
         # Keys and values are projections of the un-normalised U~, as eq. 12 writes them.
         out: Tensor = u + self.self_attn(self.norm_self(u), u)
         return out
@@ -95,10 +112,20 @@ class SceneAggregator(nn.Module):
         num_queries: M.
         depth: L_agg blocks.
         num_heads: attention heads.
+        key_position_scale: amplitude of the patch-position code added to the cross-attention
+            keys (0: none).
     """
 
-    def __init__(self, dim: int, num_queries: int, depth: int, num_heads: int) -> None:
+    def __init__(
+        self,
+        dim: int,
+        num_queries: int,
+        depth: int,
+        num_heads: int,
+        key_position_scale: float = 0.0,
+    ) -> None:
         super().__init__()
+        self.key_position_scale = key_position_scale
         self.queries = nn.Parameter(torch.randn(num_queries, dim) * dim**-0.5)
         # Row 0: the anchor view; row 1: every support view.
         self.view_type = nn.Parameter(torch.zeros(2, dim))
@@ -119,10 +146,43 @@ class SceneAggregator(nn.Module):
         kinds = torch.ones(k, dtype=torch.long, device=views.device)
         kinds[0] = 0
         tokens = (views + self.view_type[kinds][None, :, None]).reshape(b, k * n, d)
+        code = None
+        if self.key_position_scale:
+            one = patch_position_code(n, d).to(device=views.device, dtype=views.dtype)
+            code = (self.key_position_scale * one).repeat(k, 1)
         u = self.queries.expand(b, -1, -1)
         for block in self.blocks:
-            u = block(u, tokens)
+            u = block(u, tokens, code)
         return u
+
+
+def patch_position_code(n: int, dim: int) -> Tensor:
+    """A fixed sine-cosine code of each token's patch position in its view.
+
+    N tokens that form a square grid (``N = g * g``, row-major as the encoder lays out patches)
+    get a 2-D code: a quarter of the channels each for ``sin``/``cos`` of the column and of the
+    row at ``dim / 4`` frequencies from one period over the grid up to eight; any other N is
+    coded as one row. Channels past the last multiple of four stay zero.
+
+    Args:
+        n: tokens per view N.
+        dim: token width d.
+
+    Returns:
+        (N, d) float32 in [-1, 1].
+    """
+    side = math.isqrt(n)
+    index = torch.arange(n, dtype=torch.float32)
+    if side * side == n:
+        col, row, span = index % side, torch.div(index, side, rounding_mode="floor"), side
+    else:
+        col, row, span = index, torch.zeros(n), n
+    quarter = dim // 4
+    freqs = (2 * math.pi / span) * 2.0 ** (3 * torch.arange(quarter) / max(quarter, 1))
+    parts = [f(axis[:, None] * freqs) for axis in (col, row) for f in (torch.sin, torch.cos)]
+    code = torch.zeros(n, dim)
+    code[:, : 4 * quarter] = torch.cat(parts, dim=-1)
+    return code
 
 
 def cosine_distance(p: Tensor, z: Tensor) -> Tensor:
@@ -211,7 +271,9 @@ class Teacher(nn.Module):
         super().__init__()
         self.config = config
         self.half_blind = half_blind
-        self.online = SceneAggregator(dim, config.num_queries, config.depth, config.num_heads)
+        self.online = SceneAggregator(
+            dim, config.num_queries, config.depth, config.num_heads, config.key_position_scale
+        )
         self.predictor = nn.Sequential(
             nn.Linear(dim, config.predictor_hidden),
             nn.LayerNorm(config.predictor_hidden),

@@ -103,7 +103,7 @@ def module_fingerprint(module: nn.Module | None) -> str:
     for name, value in sorted(module.state_dict().items()):
         t = value.detach().cpu().contiguous()
         digest.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
-        digest.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        digest.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return digest.hexdigest()
 
 

@@ -252,6 +252,7 @@ def train_imagine(
     steps, batch_size, window = run.steps, run.batch_size, run.window
     data = TrainData(caches.frames, caches.targets, held_out=held_out, seed=config.train.seed)
     imagine = fresh_imagine(config).to(where.device).train()
+    imagine.set_target_statistics(data.train_targets())
     held = scored_episodes(data)
     before = evaluate_imagine(imagine, data, held) if evaluate else {}
     result = train_loop(

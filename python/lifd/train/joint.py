@@ -164,12 +164,12 @@ def _one_step_scene(imagine: Imagine, ctx: ImagineContext, generator: torch.Gene
         u = torch.full((b,), FILM_ONLY_U, device=ctx.lst.device, dtype=ctx.lst.dtype)
         temb = imagine.time(u)
         out: Tensor = imagine.readout(temb[:1], imagine.fusion(ctx.lst, ctx.readout, u, temb))
-        return out
+        return imagine.from_flow_space(out)
     shape = (b, imagine.num_scene_tokens, imagine.dim)
     x0 = torch.randn(shape, generator=generator, device=ctx.lst.device, dtype=ctx.lst.dtype)
     u0 = torch.zeros(b, device=ctx.lst.device, dtype=ctx.lst.dtype)
     scene: Tensor = x0 + imagine.velocity(x0, u0, ctx)
-    return scene
+    return imagine.from_flow_space(scene)
 
 
 class JointBatches:

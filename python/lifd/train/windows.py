@@ -182,6 +182,19 @@ class TrainData:
         pm, pst = stats(props)
         return Normalizer(am, ast, pm, pst)
 
+    def train_targets(self) -> Tensor:
+        """(S, M, d) every teacher target ``S*_t`` of the training episodes (masked steps only)."""
+        if self.targets is None:
+            raise InvalidInputError("this TrainData has no targets cache")
+        rows = []
+        for e in self.train_episodes:
+            mask = np.asarray(self.targets.read(int(e), "target_mask"), dtype=bool)
+            if mask.any():
+                rows.append(np.asarray(self.targets.read(int(e), "target"))[mask])
+        if not rows:
+            raise InvalidInputError("the training episodes have no step with a teacher target")
+        return torch.from_numpy(np.concatenate(rows).astype(np.float32))
+
     def draw(
         self, batch: int, length: int, step: int, rank: int = 0
     ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
