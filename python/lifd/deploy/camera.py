@@ -147,7 +147,7 @@ class SimCamera:
         """
         header, payload = self._request("FRAME")
         h, w = int(header["height"]), int(header["width"])
-        rgb = np.frombuffer(payload, dtype=np.uint8).reshape(h, w, 3)  # row-major RGB
+        rgb = np.frombuffer(payload, dtype=np.uint8).reshape(h, w, 3).copy()  # writable
         return Frame(rgb=rgb, time=float(header["time"]) + clock_offset, scene=header)
 
     def reset(self, seed: int) -> dict[str, Any]:

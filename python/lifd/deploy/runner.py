@@ -44,7 +44,7 @@ from lifd.deploy.policies import DeployPolicy, build_policy
 from lifd.deploy.recorder import DeployRecorder
 from lifd.deploy.report import DeployResult, EpisodeOutcome, summarize, write_json
 from lifd.deploy.timing import check_action, stamp_actions
-from lifd.errors import InvalidInputError, LifdError, NonFiniteError
+from lifd.errors import ConfigError, InvalidInputError, LifdError, NonFiniteError
 
 __all__ = ["DeployConfig", "DeployResult", "EpisodeOutcome", "deploy"]
 
@@ -108,7 +108,9 @@ class _Episode:
             proprio = np.concatenate([state.q, state.tcp_pose, [self.gripper.opening()]]).astype(
                 np.float32
             )
-            obs: dict[str, Any] = {"rgb": rgb, "proprio": proprio, "instruction": instruction}
+            obs: dict[str, Any] = {"rgb": rgb, "proprio": proprio}
+            if instruction:
+                obs["instruction"] = instruction
             if scene is not None:
                 obs["scene"] = scene
             actions = check_action(policy.act(obs), ACTION_DIM, step)
@@ -207,7 +209,11 @@ def deploy(cfg: DeployConfig, policy: DeployPolicy | None = None) -> DeployResul
                 device=cfg.device,
                 preset=cfg.preset,
             )
+        if side is not None and not simulated and not cfg.instruction:
+            raise ConfigError("a checkpoint on a real camera needs --instruction (the task)")
         image_size = _resolution(cfg, camera, side)
+        if side is not None:
+            _warm_up(policy, image_size, task_instruction(camera, cfg))
         max_steps = _max_steps(cfg, task)
         out_dir.mkdir(parents=True, exist_ok=True)
         recorder = DeployRecorder(store_path, image_size)
@@ -244,6 +250,31 @@ def deploy(cfg: DeployConfig, policy: DeployPolicy | None = None) -> DeployResul
     summary["stored_episodes"] = stored
     write_json(out_dir / "deploy.json", summary)
     return DeployResult(episodes, summary, error)
+
+
+def task_instruction(camera: CameraSource, cfg: DeployConfig) -> str | None:
+    """The instruction the simulator's current episode has, else ``--instruction``."""
+    if isinstance(camera, SimCamera):
+        return str(camera.info["instruction"])
+    return cfg.instruction
+
+
+def _warm_up(policy: DeployPolicy, size: tuple[int, int], instruction: str | None) -> None:
+    """One throw-away step before any clock runs.
+
+    A checkpoint's first ``act`` loads the language encoder and initialises torch: seconds
+    that must not land in an episode's first step.
+    """
+    w, h = size
+    obs: dict[str, Any] = {
+        "rgb": np.zeros((h, w, 3), np.uint8),
+        "proprio": np.zeros(13, np.float32),
+    }
+    if instruction:
+        obs["instruction"] = instruction
+    policy.reset(instruction)
+    policy.act(obs)
+    policy.reset(instruction)
 
 
 def _is_connection(exc: LifdError) -> bool:
@@ -297,7 +328,7 @@ def _one_episode(
                 seed_fn = getattr(policy, "seed", None)
                 if callable(seed_fn) and outcome.seed is not None:
                     seed_fn(outcome.seed)
-                policy.reset(instruction)
+                policy.reset(instruction or None)
                 _Episode(cfg, robot, camera, gripper, recorder, image_size).run(
                     policy, instruction, max_steps, outcome
                 )
