@@ -256,3 +256,28 @@ def test_deploy_and_eval_agree_within_their_standard_errors(sim, tmp_path):
     # the very same episodes: eval's reset seeds are deploy's
     seeds = [r["episode_seed"] for r in report["rollouts"]]
     assert seeds == [episode_seed(0, "OM", i) for i in range(int(n))]
+
+
+@pytest.mark.slow
+def test_a_checkpoint_runs_through_deploy(sim, tmp_path):
+    """An (untrained) tiny checkpoint goes the whole way: checks, warm-up, steps, recording."""
+    torch = pytest.importorskip("torch")
+    from lifd.config import preset
+    from lifd.model import LifdModel
+
+    torch.manual_seed(0)
+    LifdModel(preset("tiny")).save(tmp_path / "ckpt")
+    out = tmp_path / "dep"
+    code, _, err = run_deploy(sim, out, "--policy", str(tmp_path / "ckpt"), "--preset", "base")
+    assert code == 2
+    assert "preset 'tiny'" in err
+    code, stdout, err = run_deploy(
+        sim, out, "--policy", str(tmp_path / "ckpt"), "--preset", "tiny", "--steps", "2",
+        "--max-steps", "3", "--resolution", "96", timeout=580,
+    )  # fmt: skip
+    assert code == 0, err
+    summary = json.loads(stdout)
+    assert summary["per_episode"][0]["steps"] == 3
+    ep = EpisodeStore.open(out / "episodes").episode(0)
+    assert ep["rgb"].shape == (3, 96, 96, 3)
+    assert np.isfinite(ep["action"]).all()
