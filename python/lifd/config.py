@@ -500,6 +500,13 @@ class PolicyConfig(ConfigSection):
     language_encoder: str = "all-MiniLM-L6-v2"
     # lambda_tv >= 0: temporal-smoothness weight (DESIGN: 0.01).
     lambda_tv: float = 0.01
+    # How the network codes actions (ours; lifd.do.actions): "absolute" as the environment takes
+    # them, or "tcp_relative" (UR5e): position relative to the TCP position found in the
+    # proprioception at tcp_index (rotation vector after it). gripper_levels: the commands the
+    # last action component snaps to (empty: continuous); set from the demos by training.
+    action_coding: Literal["absolute", "tcp_relative"] = "absolute"
+    tcp_index: int = 6
+    gripper_levels: tuple[float, ...] = ()
 
     def _validate(self) -> None:
         self._require(len(self.hidden_sizes) > 0, "hidden_sizes", "must not be empty")
@@ -507,6 +514,14 @@ class PolicyConfig(ConfigSection):
         self._positive("action_dim", "language_dim")
         self._non_negative("proprio_dim", "lambda_tv")
         self._require(bool(self.language_encoder), "language_encoder", "must not be empty")
+        if self.action_coding == "tcp_relative":
+            self._require(
+                0 <= self.tcp_index <= self.proprio_dim - 6,
+                "tcp_index",
+                f"must leave room for a TCP position and rotation vector in the "
+                f"{self.proprio_dim} proprioception values",
+            )
+            self._require(self.action_dim >= 3, "action_dim", "must be >= 3 for tcp_relative")
 
 
 @dataclass(frozen=True, kw_only=True)

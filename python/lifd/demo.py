@@ -5,9 +5,10 @@ finished phase records itself in ``out/phases.json`` and is skipped when the sam
 again into the same folder (the training stages also resume mid-way from their checkpoints):
 
 1. ``data``: scripted-expert demos of the scale's task(s) (`lifd.data.generate`) in ``demos/``;
-2. ``prepare``: the training store ``train-demos/`` (UR5e: the action's position part made
-   relative to the current TCP position, and the proprioception's rotation vector put in one
-   hemisphere, see :func:`relative_actions`; MetaWorld's actions are already deltas);
+2. ``prepare``: the training store ``train-demos/``: the demos in the network's action coding
+   (`lifd.do.actions`; UR5e ``tcp_relative``: the position relative to the current TCP position,
+   the proprioception's rotation vector in one hemisphere; MetaWorld's actions are already
+   deltas and stay ``absolute``);
 3. ``look``, ``teacher``, ``imagine``, ``policy``: the four Staged stages (`lifd.train`), in
    ``train/<stage>/``, with the shared feature caches in ``train/cache/``;
 4. ``model``: the stages' weights assembled into one `lifd.model.LifdModel` folder ``model/``;
@@ -16,11 +17,8 @@ again into the same folder (the training stages also resume mid-way from their c
    and the policy again under one level of random square occlusion (``eval/``);
 6. ``report``: ``report.md``, ``report.json`` and ``plots/*.png``.
 
-Why the policy predicts a relative position: the demos' actions are absolute TCP targets, whose
-per-dimension spread over a dataset is ~10 cm while one control step moves at most 3 cm; on
-normalised targets the same L1 error is then several times larger in metres than for a step
-relative to where the tool is now. Its gripper output is snapped to the demonstrated commands
-(:func:`gripper_levels`).
+The model's config records the coding and the demonstrated gripper commands (its gripper output
+snaps to them), so `lifd eval`, `lifd deploy` and `LifdPolicy` act in environment units.
 
 What we measured at the default scale (OM, 60 demos, 2 loaded cores, December 2026): the
 trained policy does not yet succeed closed-loop. Teacher-forced on demo frames its gripper and
@@ -36,7 +34,6 @@ from __future__ import annotations
 
 import functools
 import json
-import math
 import os
 import time
 from collections.abc import Callable, Mapping
@@ -45,7 +42,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 
 from lifd.config import LifdConfig, apply_overrides, to_dict
 from lifd.errors import ConfigError
@@ -58,9 +54,6 @@ __all__ = [
     "DemoResult",
     "DemoScale",
     "DemoSettings",
-    "canonical_rotvec",
-    "gripper_levels",
-    "relative_actions",
     "run_demo",
 ]
 
@@ -190,9 +183,9 @@ class DemoSettings:
         return DEMO_TASKS[self.suite]
 
     @property
-    def relative(self) -> bool:
-        """Whether the policy predicts the position relative to the tool (UR5e)."""
-        return self.suite == "ur5e"
+    def coding(self) -> str:
+        """The network's action coding (`lifd.do.actions`): UR5e ``tcp_relative``."""
+        return "tcp_relative" if self.suite == "ur5e" else "absolute"
 
 
 def _tiny() -> LifdConfig:
@@ -201,130 +194,18 @@ def _tiny() -> LifdConfig:
     return preset("tiny")
 
 
-# --------------------------------------------------------------------------------------------
-# What the policy predicts (UR5e): relative positions, one rotation-vector hemisphere.
-# --------------------------------------------------------------------------------------------
-
-_TCP = slice(6, 9)  # UR5e proprio: q (6), TCP position (3), rotation vector (3), gripper (1)
-_ROT = slice(9, 12)
-
-
-def canonical_rotvec(rotvec: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
-    """The same rotations with rotation vectors near angle pi in one hemisphere.
-
-    A rotation by ~pi (the tool pointing down) has two nearby rotation vectors, ``r`` and
-    ``-r (2 pi - |r|) / |r|``; the robot reports either. Vectors longer than ``pi - 0.5`` whose
-    ``x + y`` is negative are swapped for the other one, so the policy sees one of them.
-
-    Args:
-        rotvec: (..., 3) rotation vectors [rad].
-
-    Returns:
-        (..., 3) float32, equal rotations.
-    """
-    r = np.asarray(rotvec, dtype=np.float64)
-    angle = np.linalg.norm(r, axis=-1, keepdims=True)
-    flip = (angle > math.pi - 0.5) & ((r[..., :1] + r[..., 1:2]) < 0)
-    other = -r * (2 * math.pi - angle) / np.maximum(angle, 1e-9)
-    return np.where(flip, other, r).astype(np.float32)
-
-
-def relative_actions(
-    proprio: npt.NDArray[np.float32], action: npt.NDArray[np.float32]
-) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-    """UR5e demo steps as the demo's policy learns them.
-
-    Args:
-        proprio: (T, 13) ``[q, TCP position, rotation vector, gripper]``.
-        action: (T, 7) ``[TCP position target, rotation vector target, gripper]``.
-
-    Returns:
-        ``(proprio, action)``: the proprioception with :func:`canonical_rotvec` applied, and the
-        action with its position part minus the current TCP position [m] (rotation and gripper
-        unchanged).
-    """
-    p = np.array(proprio, dtype=np.float32)
-    a = np.array(action, dtype=np.float32)
-    p[..., _ROT] = canonical_rotvec(p[..., _ROT])
-    a[..., :3] -= p[..., _TCP]
-    return p, a
-
-
-def gripper_levels(actions: npt.NDArray[np.float32], most: int = 4) -> tuple[float, ...]:
-    """The distinct gripper commands of the demos (the last action component), if few.
-
-    The scripted experts only open or close (UR5e: 0 or the open width, 0.647), so the policy's
-    gripper output is snapped to the nearest demonstrated command (see :class:`_DemoActions`).
-
-    Args:
-        actions: (T, A) demo actions.
-        most: more distinct values (rounded to 1e-3) than this mean a continuous gripper.
-
-    Returns:
-        The sorted values, or ``()`` for a continuous gripper.
-    """
-    values = np.unique(np.round(np.asarray(actions, dtype=np.float64)[:, -1], 3))
-    return tuple(float(v) for v in values) if len(values) <= most else ()
-
-
-class _DemoActions:
-    """The trained policy acting in the environment's units.
-
-    With ``relative`` (UR5e, :func:`relative_actions`): the rotation vector it sees is made
-    canonical and the current TCP position is added to its position output. With ``levels``:
-    its gripper output is snapped to the nearest demonstrated command; a gripper half-way
-    between open and closed is a state the demos never show, and the policy, which reads the
-    gripper's opening in its proprioception, takes it for "holding the block" (we measured
-    this: an unsnapped first command of 0.52 for 0.647 made it close at once and lift).
-    """
-
-    def __init__(self, inner: Any, relative: bool, levels: tuple[float, ...]) -> None:  # noqa: ANN401
-        self.inner = inner
-        self.relative = relative
-        self.levels = np.asarray(levels, dtype=np.float32)
-
-    @property
-    def diagnostics(self) -> Any:  # noqa: ANN401 - the inner policy's PolicyDiagnostics
-        """The inner policy's diagnostics (``Ŝ_t`` for the SCI)."""
-        return self.inner.diagnostics
-
-    def reset(self, instruction: str | None = None) -> None:
-        """Start an episode."""
-        self.inner.reset(instruction)
-
-    def zero_memory(self) -> None:
-        """Zero the inner policy's memory."""
-        self.inner.zero_memory()
-
-    def act(self, observation: Mapping[str, Any]) -> npt.NDArray[np.float32]:
-        """(A,) the action in the environment's units (UR5e: absolute TCP target)."""
-        proprio = np.asarray(observation["proprio"], dtype=np.float32).copy()
-        if self.relative:
-            proprio[_ROT] = canonical_rotvec(proprio[_ROT])
-        action = np.array(self.inner.act({**observation, "proprio": proprio}), dtype=np.float32)
-        if self.relative:
-            action[:3] += proprio[_TCP]
-        if self.levels.size:
-            action[-1] = self.levels[int(np.argmin(np.abs(self.levels - action[-1])))]
-        return action
-
-
 @dataclass(frozen=True)
 class DemoPolicy:
     """The trained demo policy as a picklable `lifd.eval.policies.PolicyFactory`.
 
     Attributes:
-        model: the model folder.
+        model: the model folder (its config carries the action coding).
         steps: J of the Imagine sampler.
-        relative: it was trained on :func:`relative_actions`.
-        levels: gripper commands to snap to (:func:`gripper_levels`; empty: none).
         language: the sentence encoder it was trained with.
     """
 
     model: str
     steps: int
-    relative: bool
-    levels: tuple[float, ...] = ()
     language: str = "minilm"
 
     def __call__(self, env: object) -> Any:  # noqa: ANN401 - a lifd.eval.policies.Policy
@@ -337,8 +218,7 @@ class DemoPolicy:
         model = load_model(self.model)
         backend: Any = self.language
         language = LanguageEncoder(model.config.policy, backend=backend)
-        policy = LifdPolicy(model, steps=self.steps, language=language, seed=0)
-        return _DemoActions(policy, self.relative, self.levels)
+        return LifdPolicy(model, steps=self.steps, language=language, seed=0)
 
 
 @dataclass(frozen=True)
@@ -408,6 +288,7 @@ def _config(s: DemoSettings) -> LifdConfig:
         f"policy.action_dim={suite.action_dim}",
         f"train.seed={s.seed}",
         f"train.window={s.scale.window}",
+        f"policy.action_coding={s.coding}",
     ]
     return apply_overrides(s.config, sets)
 
@@ -436,12 +317,14 @@ def phase_data(s: DemoSettings) -> dict[str, Any]:
     return {"episodes": len(lengths), "steps": sum(lengths), "mean_length": float(np.mean(lengths))}
 
 
-def phase_prepare(s: DemoSettings) -> dict[str, Any]:
-    """Write ``out/train-demos``: the demos as the policy learns them (see the module doc)."""
+def phase_prepare(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
+    """Write ``out/train-demos``: the demos in the network's action coding (module doc)."""
     import shutil
 
     from lifd.data.store import EpisodeStore
+    from lifd.do.actions import ActionCoding
 
+    coding = ActionCoding(cfg.policy)
     src, dst = s.out / "demos", s.out / "train-demos"
     if dst.exists():
         shutil.rmtree(dst)
@@ -449,15 +332,12 @@ def phase_prepare(s: DemoSettings) -> dict[str, Any]:
         names = [f.name for f in store.fields]
         for i in range(len(store)):
             steps = {n: np.asarray(store.read(i, n)) for n in names}
-            if s.relative:
-                steps["proprio"], steps["action"] = relative_actions(
-                    steps["proprio"], steps["action"]
-                )
+            steps["proprio"], steps["action"] = coding.encode(steps["proprio"], steps["action"])
             out.begin_episode(store.meta(i))
             out.extend(steps)
             out.end_episode()
         count = len(store)
-    return {"episodes": count, "relative_position": s.relative}
+    return {"episodes": count, "action_coding": cfg.policy.action_coding}
 
 
 def _train(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
@@ -574,9 +454,15 @@ def phase_model(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
     """Assemble the stages' weights into one model folder ``out/model``."""
     from safetensors.torch import load_file
 
+    from lifd.data.store import EpisodeStore
+    from lifd.do.actions import gripper_levels
     from lifd.model import LifdModel
     from lifd.train.parts import load_module
 
+    with EpisodeStore.open(s.out / "train-demos") as store:
+        actions = np.concatenate([store.read(i, "action") for i in range(len(store))])
+    levels = gripper_levels(actions)
+    cfg = replace(cfg, policy=replace(cfg.policy, gripper_levels=levels))
     root = s.out / "train"
     model = LifdModel(cfg)
     load_module(model.encoder, root / "look" / "encoder.safetensors", "encoder")
@@ -594,7 +480,11 @@ def phase_model(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
         proprio_std=parts["proprio_std"],
     )
     path = model.save(s.out / "model")
-    return {"path": str(path), "parameters": sum(p.numel() for p in model.parameters())}
+    return {
+        "path": str(path),
+        "parameters": sum(p.numel() for p in model.parameters()),
+        "gripper_levels": list(levels),
+    }
 
 
 def phase_eval(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
@@ -616,12 +506,7 @@ def phase_eval(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
     )
     env = DemoEnv(spec, s.scale.max_steps)
     model = str(s.out / "model")
-    from lifd.data.store import EpisodeStore
-
-    with EpisodeStore.open(s.out / "train-demos") as store:
-        actions = np.concatenate([store.read(i, "action") for i in range(len(store))])
-    levels = gripper_levels(actions)
-    lifd = DemoPolicy(model, s.scale.scene_steps, s.relative, levels, s.language)
+    lifd = DemoPolicy(model, s.scale.scene_steps, s.language)
     common: dict[str, Any] = {
         "env": env,
         "seeds": s.scale.seeds,
@@ -808,11 +693,11 @@ def _markdown(
         "",
         "Plots: `plots/success.png`, `plots/sci.png`. Rollouts: `eval/rollouts.json`.",
     ]
-    if s.relative:
+    if s.coding == "tcp_relative":
         lines += [
             "",
             "The policy predicts the TCP position relative to the current one (added back when "
-            "acting) and sees the rotation vector in one hemisphere; see `lifd.demo`.",
+            "acting) and sees the rotation vector in one hemisphere; see `lifd.do.actions`.",
         ]
     return lines
 
@@ -857,7 +742,7 @@ def run_demo(s: DemoSettings, echo: Callable[[str], None] = lambda _: None) -> D
         )
     )
     phases.run("data", lambda: phase_data(s))
-    phases.run("prepare", lambda: phase_prepare(s))
+    phases.run("prepare", lambda: phase_prepare(s, cfg))
     stages: tuple[tuple[str, Callable[[DemoSettings, LifdConfig], dict[str, Any]]], ...] = (
         ("look", phase_look),
         ("teacher", phase_teacher),

@@ -3,20 +3,11 @@
 import argparse
 import json
 
-import numpy as np
 import pytest
 
 from lifd.cli import demo as demo_cmd
 from lifd.cli.main import build_parser, main
-from lifd.demo import (
-    SCALES,
-    DemoSettings,
-    _DemoActions,
-    _Phases,
-    canonical_rotvec,
-    gripper_levels,
-    relative_actions,
-)
+from lifd.demo import SCALES, DemoSettings, _Phases
 from lifd.errors import ConfigError
 
 
@@ -25,20 +16,13 @@ def _settings(*argv: str) -> DemoSettings:
     return demo_cmd.settings(args)
 
 
-def _rotation(r: np.ndarray) -> np.ndarray:
-    angle = float(np.linalg.norm(r))
-    k = r / angle
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx
-
-
 def test_defaults_are_the_measured_scale_on_ur5e(tmp_path):
     s = _settings("--out", str(tmp_path / "run"))
     assert s.scale is SCALES["default"]
     assert s.suite == "ur5e"
     assert s.tasks == ("OM",)
     assert s.config.name == "tiny"
-    assert s.relative
+    assert s.coding == "tcp_relative"
 
 
 def test_default_out_folder_is_dated_under_runs():
@@ -55,7 +39,7 @@ def test_scale_suite_seed_and_overrides_reach_the_settings(tmp_path):
     assert s.scale is SCALES["smoke"]
     assert (s.suite, s.seed, s.workers) == ("metaworld", 3, 1)
     assert s.config.teacher.num_queries == 8
-    assert not s.relative  # MetaWorld's actions are already deltas
+    assert s.coding == "absolute"  # MetaWorld's actions are already deltas
 
 
 def test_config_file_is_read(tmp_path):
@@ -102,77 +86,6 @@ def test_settings_check_their_fields(tmp_path):
         DemoSettings(out=tmp_path, scale=SCALES["smoke"], suite="robosuite")
     with pytest.raises(ConfigError, match="language"):
         DemoSettings(out=tmp_path, scale=SCALES["smoke"], language="bert")
-
-
-def test_canonical_rotvec_keeps_the_rotation_and_picks_one_hemisphere():
-    rng = np.random.default_rng(0)
-    axes = rng.standard_normal((20, 3))
-    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
-    angles = rng.uniform(0.1, np.pi - 1e-3, size=(20, 1))
-    r = (axes * angles).astype(np.float32)
-    out = canonical_rotvec(r)
-    for a, b in zip(r, out, strict=True):
-        np.testing.assert_allclose(
-            _rotation(a.astype(float)), _rotation(b.astype(float)), atol=1e-5
-        )
-    near_pi = np.linalg.norm(out, axis=1) > np.pi - 0.5
-    assert (out[near_pi, 0] + out[near_pi, 1] >= 0).all()
-    # The two spellings of one tool-down pose map to the same vector.
-    down = np.array([2.18, 2.262, 0.0], dtype=np.float32)
-    other = -down * (2 * np.pi - np.linalg.norm(down)) / np.linalg.norm(down)
-    np.testing.assert_allclose(canonical_rotvec(other), down, atol=1e-5)
-
-
-def test_relative_actions_subtract_the_tool_position_only():
-    rng = np.random.default_rng(1)
-    proprio = rng.standard_normal((5, 13)).astype(np.float32)
-    action = rng.standard_normal((5, 7)).astype(np.float32)
-    p, a = relative_actions(proprio, action)
-    np.testing.assert_allclose(a[:, :3], action[:, :3] - proprio[:, 6:9], atol=1e-6)
-    np.testing.assert_array_equal(a[:, 3:], action[:, 3:])
-    np.testing.assert_array_equal(p[:, :9], proprio[:, :9])
-    np.testing.assert_array_equal(p[:, 12], proprio[:, 12])
-
-
-class _Fixed:
-    def __init__(self):
-        self.seen = None
-        self.diagnostics = {"scene": np.zeros((2, 3), np.float32)}
-
-    def reset(self, instruction=None):
-        self.seen = None
-
-    def zero_memory(self):
-        pass
-
-    def act(self, observation):
-        self.seen = observation
-        return np.array([0.01, -0.02, 0.0, 2.0, 2.0, 0.0, 0.5], np.float32)
-
-
-def test_relative_policy_acts_in_absolute_units():
-    inner = _Fixed()
-    policy = _DemoActions(inner, relative=True, levels=())
-    proprio = np.zeros(13, np.float32)
-    proprio[6:9] = (-0.5, 0.1, 0.3)
-    proprio[9:12] = -np.array([2.18, 2.262, 0.0]) * (2 * np.pi - 3.1414) / 3.1414
-    action = policy.act({"rgb": np.zeros((4, 4, 3), np.uint8), "proprio": proprio})
-    np.testing.assert_allclose(action[:3], [-0.49, 0.08, 0.3], atol=1e-6)
-    np.testing.assert_allclose(action[3:], [2.0, 2.0, 0.0, 0.5])
-    assert inner.seen["proprio"][9] + inner.seen["proprio"][10] > 0  # canonical rotation seen
-    assert policy.diagnostics is inner.diagnostics
-
-
-def test_gripper_is_snapped_to_the_demonstrated_commands():
-    demo = np.zeros((6, 7), np.float32)
-    demo[::2, 6] = 0.647
-    assert gripper_levels(demo) == pytest.approx((0.0, 0.647))
-    continuous = np.linspace(0, 1, 50, dtype=np.float32)[:, None].repeat(7, 1)
-    assert gripper_levels(continuous) == ()
-    policy = _DemoActions(_Fixed(), relative=False, levels=(0.0, 0.647))
-    action = policy.act({"rgb": np.zeros((4, 4, 3), np.uint8), "proprio": np.zeros(13)})
-    assert action[6] == pytest.approx(0.647)  # 0.5 is nearer the open command
-    np.testing.assert_allclose(action[:3], [0.01, -0.02, 0.0])  # not relative: untouched
 
 
 def test_phases_skip_what_is_done_and_remember_it_on_disk(tmp_path):

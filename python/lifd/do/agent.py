@@ -7,6 +7,10 @@ Per call of :meth:`LifdPolicy.act` (paper §III, DESIGN.md §1, deploy time)::
     Ŝ_t = Euler_J(v_cfg, X_0 ~ N(0, I))                            (1, M, d)
     Z_t = Focus(Ŝ_t);  Â_t = pi_psi([vec Z_t; norm(P_t); e_L])    (1, A), back to robot units
 
+``P_t`` and ``Â_t`` pass through the checkpoint's action coding (`lifd.do.actions`: e.g. the
+position relative to the tool, the gripper snapped to the demonstrated commands), so the action
+returned is in the environment's units whatever the network predicts.
+
 Our readings, where the brief leaves room:
 
 - Images of another size are resized to the encoder's square input (bilinear, antialiased), so
@@ -36,6 +40,7 @@ from numpy.typing import NDArray
 from torch import Tensor
 
 from lifd.config import PolicyConfig
+from lifd.do.actions import ActionCoding
 from lifd.do.language import LanguageEncoder
 from lifd.errors import InvalidDtypeError, InvalidInputError, NonFiniteError, ShapeError
 from lifd.model import LifdModel
@@ -100,6 +105,7 @@ class LifdPolicy:
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.config = model.config
+        self.coding = ActionCoding(model.config.policy)
         self.sampler: Sampler = sampler
         self._steps = self._check_steps(steps)
         self._cfg_weight = self._check_cfg_weight(cfg_weight)
@@ -224,7 +230,8 @@ class LifdPolicy:
             if key not in observation:
                 raise InvalidInputError(f"observation has no {key!r} (keys: {list(observation)})")
         image = self._image(observation["rgb"])
-        proprio = self._proprio(observation["proprio"])
+        raw = self._proprio(observation["proprio"])  # (1, P) environment units
+        proprio = torch.from_numpy(self.coding.observe(raw[0].cpu().numpy())).to(self.device)[None]
         language = self._embedding(observation.get("instruction"))
         model = self.model
         with torch.inference_mode():
@@ -239,6 +246,7 @@ class LifdPolicy:
                 f"the policy produced a non-finite action {action.tolist()}; hold the robot "
                 "(the memory was left at its previous state)"
             )
+        decoded = self.coding.decode(raw[0].cpu().numpy(), action.cpu().numpy())
         self._memory = memory
         self._step += 1
         self._diagnostics = PolicyDiagnostics(
@@ -247,8 +255,7 @@ class LifdPolicy:
             slots=None if focus.slots is None else focus.slots[0].cpu(),
             attention=None if focus.attention is None else focus.attention[0].cpu(),
         )
-        out: NDArray[np.float32] = action.cpu().numpy().astype(np.float32)
-        return out
+        return decoded
 
     # ------------------------------------------------------------------------------------------
 
