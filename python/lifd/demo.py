@@ -20,14 +20,16 @@ again into the same folder (the training stages also resume mid-way from their c
 The model's config records the coding and the demonstrated gripper commands (its gripper output
 snaps to them), so `lifd eval`, `lifd deploy` and `LifdPolicy` act in environment units.
 
-What we measured at the default scale (OM, 60 demos, 2 loaded cores, December 2026): the
-trained policy does not yet succeed closed-loop. Teacher-forced on demo frames its gripper and
-height commands follow the expert's, but its horizontal step toward the block is close to the
-dataset's mean direction whatever the image shows (demo 55: predicted (-1.2, 1.6) cm against
-the expert's (-1.1, -0.2) cm), so the grasp misses: the scene tokens ``Ŝ_t`` of this CPU-scale
-encoder, teacher and Imagine carry too little of where the bowl is for the policy to use.
-Unsnapped, a first gripper command of 0.52 (for 0.647) read back as "holding" and made it close
-at once. The report states each run's numbers beside the baselines.
+What we measured at the default scale (OM, 60 demos, 2 quiet cores, December 2026): 19.6 min in
+all; the trained policy does not succeed closed-loop (0/10; random 1/10, expert 10/10). Ridge
+probes of the block's grasp position (x/y error, 60 episodes, episode-wise 5-fold) say why:
+the anchor view's LST carries it (2.3/4.0 cm against 4.2/7.8 cm for the mean), the teacher's
+S* now some (3.8/4.7 cm, with the key position code; none before), Imagine's samples none
+(5.3/9.3 cm): after 400 CPU steps the flow's samples still differ from their targets by about
+as much as targets differ between scenes, so the policy steers toward the dataset's mean
+direction. The FiLM-only ablation fits the same targets far better (held-out SCI 0.009 against
+the flow's 0.038). Unsnapped, a first gripper command of 0.52 (for 0.647) read back as
+"holding" and made it close at once (hence `policy.gripper_levels`).
 """
 
 from __future__ import annotations
@@ -80,7 +82,7 @@ class DemoScale:
         scene_steps: J of the scenes the policy trains on and acts with.
         seeds: evaluation seeds S.
         rollouts: rollouts N per task and seed.
-        max_steps: rollout step limit (UR5e; the expert needs ~56 steps on OM).
+        max_steps: rollout step limit (UR5e; the expert's OM demos take 53-60 steps).
         occlusion: the occluded fraction of the policy image in the occlusion arm.
         view_every: training views every k-th demo step.
     """
@@ -135,7 +137,7 @@ SCALES: dict[str, DemoScale] = {
         scene_steps=4,
         seeds=2,
         rollouts=5,
-        max_steps=120,
+        max_steps=90,
         occlusion=0.3,
     ),
 }
