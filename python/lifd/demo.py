@@ -20,7 +20,7 @@ again into the same folder (the training stages also resume mid-way from their c
 The model's config records the coding and the demonstrated gripper commands (its gripper output
 snaps to them), so `lifd eval`, `lifd deploy` and `LifdPolicy` act in environment units.
 
-What we measured at the default scale (OM, 60 demos, 2 quiet cores, December 2026): 19.6 min in
+What we measured at the default scale (OM, 60 demos, 2 quiet cores, December 2026): 15.7 min in
 all; the trained policy does not succeed closed-loop (0/10; random 1/10, expert 10/10). Ridge
 probes of the block's grasp position (x/y error, 60 episodes, episode-wise 5-fold) say why:
 the anchor view's LST carries it (2.3/4.0 cm against 4.2/7.8 cm for the mean), the teacher's
