@@ -231,6 +231,9 @@ pub struct Core {
     last_ts: f64,
     last_command: f64,
     mode: LoopMode,
+    /// The mode a stream hold interrupted, restored when packages come back (a hold during a
+    /// stop must not resume the abandoned plan).
+    held_from: LoopMode,
     fault: Option<Fault>,
     /// Counters and timing rings.
     pub counters: LoopCounters,
@@ -260,6 +263,7 @@ impl Core {
             last_ts: first.controller_time,
             last_command: first.host_time,
             mode: LoopMode::Running,
+            held_from: LoopMode::Running,
             fault: None,
             counters: LoopCounters::new(8192),
         })
@@ -345,7 +349,7 @@ impl Core {
         self.last_ts = obs.controller_time;
         self.note_echo(obs);
         if self.mode == LoopMode::Hold {
-            self.mode = LoopMode::Running;
+            self.mode = self.held_from;
         }
         if self.fault.is_none() {
             if let Some(f) = check(obs) {
@@ -373,6 +377,7 @@ impl Core {
             self.counters.last_fault_gap = gap;
             self.enter_fault(Fault::StreamSilent { gap });
         } else if self.fault.is_none() && self.mode != LoopMode::Hold {
+            self.held_from = self.mode;
             self.mode = LoopMode::Hold;
             self.counters.stream_holds += 1;
             self.counters.last_hold_gap = gap;

@@ -167,6 +167,33 @@ fn command_watchdog_brakes_and_a_new_command_resumes() {
 }
 
 #[test]
+fn a_stream_hold_during_a_stop_does_not_resume_the_plan() {
+    let mut fake = Fake::new();
+    let mut core = Core::new(config(), &fake.obs, 7).expect("core");
+    let mut q = HOME;
+    q[0] += 3.0;
+    let mut cmds = vec![Command::Servo { q, duration: 4.0 }];
+    for _ in 0..20 {
+        tick(&mut core, &mut fake, &mut cmds);
+    }
+    cmds.push(Command::Stop);
+    tick(&mut core, &mut fake, &mut cmds);
+    assert_eq!(core.mode(), LoopMode::Braking);
+    // One late package while braking: a stream hold.
+    let last = fake.obs.host_time;
+    core.on_silence(last + 1.5 * DT + 1e-9).expect("hold");
+    assert_eq!(core.mode(), LoopMode::Hold);
+    for _ in 0..150 {
+        tick(&mut core, &mut fake, &mut cmds);
+        assert_ne!(core.mode(), LoopMode::Running, "the stop was undone");
+    }
+    assert_eq!(core.mode(), LoopMode::Braking);
+    assert!(core.command().qd.iter().all(|v| v.abs() < 1e-9), "at rest");
+    assert!(core.command().q[0] < HOME[0] + 1.0, "the abandoned plan went on");
+    assert_eq!(core.counters.watchdog_stops, 0);
+}
+
+#[test]
 fn silence_holds_at_one_and_a_half_periods_and_faults_at_three() {
     let mut fake = Fake::new();
     let mut core = Core::new(config(), &fake.obs, 7).expect("core");
