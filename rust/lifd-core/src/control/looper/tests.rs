@@ -189,7 +189,10 @@ fn a_stream_hold_during_a_stop_does_not_resume_the_plan() {
     }
     assert_eq!(core.mode(), LoopMode::Braking);
     assert!(core.command().qd.iter().all(|v| v.abs() < 1e-9), "at rest");
-    assert!(core.command().q[0] < HOME[0] + 1.0, "the abandoned plan went on");
+    assert!(
+        core.command().q[0] < HOME[0] + 1.0,
+        "the abandoned plan went on"
+    );
     assert_eq!(core.counters.watchdog_stops, 0);
 }
 
