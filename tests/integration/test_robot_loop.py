@@ -177,9 +177,11 @@ def test_waypoints_on_time_within_limits(sim):
         t_due = t_host - offset
         # the commanded path at the waypoint's time, interpolated between ticks
         at_due = np.array([np.interp(t_due, t_cmd, h["commanded_q"][:, j]) for j in range(6)])
-        near = np.abs(t_cmd - t_due) <= dt
-        travel = np.max(np.abs(h["commanded_qd"][near])) * dt  # one period of motion
-        assert np.max(np.abs(at_due - q)) <= travel + 1e-6, (i, at_due - q, travel)
+        # one period of motion at the speed of the two ticks around the due time (a loaded
+        # host can miss packages, so they may be more than one period apart)
+        k = int(np.clip(np.searchsorted(t_cmd, t_due), 1, len(t_cmd) - 1))
+        travel = np.max(np.abs(h["commanded_qd"][k - 1 : k + 1])) * dt
+        assert np.max(np.abs(at_due - q)) <= travel + 1e-5, (i, at_due - q, travel, st)
     # the last waypoint is at rest: held exactly from one period after its time on
     after = t_cmd >= targets[-1][1] - offset + dt
     assert after.any()

@@ -13,6 +13,9 @@ use crate::Result;
 
 /// Sequence numbers remembered for the latency of their echo.
 const SENT_SLOTS: usize = 256;
+/// The most missed control periods one package catches up along the trajectory (bounded work
+/// per tick; a longer gap is a stream fault long before this at the default silence limits).
+const MAX_CATCH_UP: usize = 64;
 /// How far the commanded TCP may stray outside the workspace box before the loop faults [m]
 /// (joint-space motion between two targets inside the box can bulge slightly out of it).
 pub const WORKSPACE_MARGIN: f64 = 0.02;
@@ -509,12 +512,32 @@ impl Core {
 
     /// The next commanded state and the registers carrying it (sequence number unset).
     fn advance(&mut self, ts: f64) -> Registers {
-        // The state about to be computed is for `ts + dt`: the current one is "at" `ts`.
-        let _ = self.streamer.set_time(ts);
-        let next = match self.mode {
-            LoopMode::Running | LoopMode::Hold => self.streamer.follow(&self.schedule),
-            LoopMode::Braking | LoopMode::ShuttingDown | LoopMode::Fault => self.streamer.update(),
+        // The last command was for the streamer's time; packages the host missed since then
+        // (the controller's clock moved on by more than one period) are caught up along the
+        // same trajectory, so the stream stays on the controller's clock instead of falling one
+        // period behind per missed package. The commands for those periods were never sent.
+        let missed = ((ts - self.streamer.time()) / self.cfg.dt).round();
+        let steps = if missed.is_finite() && missed > 0.0 {
+            1 + (missed as usize).min(MAX_CATCH_UP)
+        } else {
+            1
         };
+        let mut next = Ok(self.command);
+        for step in 0..steps {
+            if step + 1 == steps {
+                // The state about to be computed is for `ts + dt`: the current one is "at" `ts`.
+                let _ = self.streamer.set_time(ts);
+            }
+            next = match self.mode {
+                LoopMode::Running | LoopMode::Hold => self.streamer.follow(&self.schedule),
+                LoopMode::Braking | LoopMode::ShuttingDown | LoopMode::Fault => {
+                    self.streamer.update()
+                }
+            };
+            if next.is_err() {
+                break;
+            }
+        }
         match next {
             Ok(state) => self.command = state,
             Err(_) => self.enter_fault(Fault::Planning),

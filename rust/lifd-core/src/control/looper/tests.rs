@@ -122,6 +122,45 @@ fn stream_respects_limits_and_waypoints_arrive_on_time() {
 }
 
 #[test]
+fn skipped_packages_do_not_make_waypoints_late() {
+    // A loaded host misses packages (the newest one wins): the command must stay on the
+    // controller's clock, not fall one period behind per missed package.
+    let mut fake = Fake::new();
+    let cfg = CoreConfig {
+        command_timeout: 5.0,
+        ..config()
+    };
+    let mut core = Core::new(cfg, &fake.obs, 7).expect("core");
+    let mut target = HOME;
+    target[0] += 0.4;
+    let t_w = fake.obs.host_time + 1.0;
+    let mut cmds = vec![Command::Waypoint { q: target, t: t_w }];
+    let mut arrival = None;
+    let mut skipped_total = 0;
+    for k in 0..200 {
+        let skipped = usize::from(k % 7 == 3);
+        for _ in 0..skipped {
+            fake.advance();
+        }
+        skipped_total += skipped;
+        let obs = fake.advance();
+        let r = core.on_package(&obs, skipped, &mut cmds, obs.host_time);
+        fake.apply(&r);
+        if arrival.is_none() && r.q.iter().zip(&target).all(|(a, b)| (a - b).abs() < 1e-6) {
+            arrival = Some(fake.obs.controller_time + DT);
+        }
+    }
+    assert!(skipped_total > 20);
+    let arrival = arrival.expect("the waypoint was reached");
+    let due = t_w - OFFSET;
+    // one period of slack on top: a skipped package can hide the exact arrival tick
+    assert!(
+        arrival >= due - 1e-9 && arrival < due + 2.0 * DT + 1e-9,
+        "arrived at {arrival}, due {due}"
+    );
+}
+
+#[test]
 fn past_waypoints_are_ignored() {
     let mut fake = Fake::new();
     let mut core = Core::new(config(), &fake.obs, 7).expect("core");
