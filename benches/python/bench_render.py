@@ -6,11 +6,11 @@ policy view (``front``, RGB) plus the seven rig views (``front``, ``top``, ``bac
 same UR5e tabletop scene (family ``--task``, seed 0, states along the scripted expert's path).
 
 - ``lifd``: `lifd.envs.render.RGBDRenderer`, what `lifd.data.generate` uses: one render pass per
-  camera with colour and depth read back together, no MSAA, shadows, reflections or skybox
-  (8 passes per frame).
+  camera with colour and depth read back together, no MSAA, shadows, reflections or skybox,
+  primitives tessellated with 12 slices, 8 stacks and one quad per box face (8 passes per frame).
 - ``mujoco defaults``: ``mujoco.Renderer`` on a separately compiled copy of the same world,
-  left at MuJoCo's defaults (4x MSAA, shadows, reflections and skybox on), depth by a second
-  render with ``enable_depth_rendering`` (1 + 7 x 2 = 15 passes per frame).
+  left at MuJoCo's defaults (4x MSAA, shadows, reflections and skybox on, 28 slices, 16 stacks,
+  4 quads), depth by a second render with ``enable_depth_rendering`` (1 + 7 x 2 = 15 passes).
 
 Each is run in one process and in ``--workers`` (2) spawned processes rendering concurrently
 (throughput = all frames / wall time between a common start and the last finish); the
@@ -22,39 +22,39 @@ written from the rendered frames (LZ4, training views every 5th step), and print
 the smoke, CI and paper-scale UR5e datasets from those numbers.
 
 Measured (defaults, 2026-12-17, on a 2-vCPU Intel Xeon VM without GPU, Mesa llvmpipe through
-EGL, shared with six other jobs: load average 13-18 on 2 cores, so this process got roughly a
-tenth of a core and the wall times are mostly waiting):
+EGL, quiet: load average 0.5 at the start), the commit before the tessellation change and after
+it, each run side by side with its own baseline:
 
-==============================  ========  ===========  ==============  ============
-renderer (224 px, 8 images)     workers   frames/s     vs defaults     CPU ms/frame
-==============================  ========  ===========  ==============  ============
-mujoco defaults                 1         0.71         1.0x            332
-mujoco defaults                 2         0.66         1.0x
-lifd RGBDRenderer               1         1.83         2.6x            102
-lifd RGBDRenderer               2         2.95         4.5x
-==============================  ========  ===========  ==============  ============
+==============================  ========  ==================  ==================
+renderer (224 px, 8 images)     workers   before: fps (vs)    after: fps (vs)
+==============================  ========  ==================  ==================
+mujoco defaults                 1         3.74 (1.0x)         4.50 (1.0x)
+mujoco defaults                 2         6.06 (1.0x)         6.78 (1.0x)
+lifd RGBDRenderer               1         9.20 (2.5x)         22.35 (5.0x)
+lifd RGBDRenderer               2         16.77 (2.8x)        39.97 (5.9x)
+CPU ms/frame, defaults / lifd   1         394 / 123 (3.2x)    316 / 50 (6.4x)
+==============================  ========  ==================  ==================
 
-By CPU time the generator's path does a frame with 3.2x less work than MuJoCo's defaults on
-this scene (the issue's goal is 5x: the procedural UR5e is made of primitives, so shadows and
-MSAA cost less here than on MetaWorld's meshes, FEASIBILITY.md section 3); two workers gave
-1.6x the frames of one on a machine with no idle core (earlier runs: 1.2x to 1.9x). Per step
-in CPU time: physics + expert 31.5 ms, policy view 8.6 ms (112 px) / 10.4 ms (224 px), seven
-views with depth 58 / 81 ms; a store takes 17 kB/step at 112 px and 44 kB/step at 224 px
-(views every 5th step). Dataset costs at one idle core per worker (CPU time x steps):
+Where the time went: llvmpipe transforms and lights every vertex on the CPU, and the scene's
+floor plane was drawn as a 5 cm grid (14,400 quads per view; its rendering grid is now 1 m, in
+the world model, so both rows gain from that) while MuJoCo's default tessellation gives each
+of the 15 cylinders 28 slices and each box face 16 quads. The 12-gon strays at most 3.4 % of a
+radius from the true surface; the depth-versus-ray-cast tests still hold (median < 1 mm).
+Two workers gave 1.79x the frames of one. Per step in CPU time (after): physics + expert
+30.8 ms, policy view 3.9 ms (112 px) / 7.7 ms (224 px), seven views with depth 26 / 52 ms; a
+store takes 16 kB/step at 112 px and 41 kB/step at 224 px (views every 5th step). Dataset
+costs at one idle core per worker (CPU time x steps):
 
 =======  ======  ======  ==============  ==============  =======
 dataset  demos   steps   min, 1 worker   min, 2 workers  GB
 =======  ======  ======  ==============  ==============  =======
-smoke    8       1036    0.9             0.6             0.02
-CI       40      5180    4.5             2.8             0.09
-paper    200     25900   25.0            15.5            1.14
+smoke    8       1036    0.7             0.4             0.02
+CI       40      5180    3.4             1.9             0.08
+paper    200     25900   21.1            11.8            1.06
 =======  ======  ======  ==============  ==============  =======
 
 (smoke and CI: the 4 UR5e families x 2 and x 10 demos at 112 px; paper: 4 x 50 at 224 px; all
-with the 7 views every 5th step.) Checked end to end: ``lifd data generate --tasks
-OM,SA,HTR,LR --demos 2 --resolution 112 --workers 2`` wrote the smoke set (8 demos, 1028
-steps, 19 MB) in 71 CPU s (parent and workers, imports and scene compiles included) and 3.8 min
-of wall time at load 10.
+with the 7 views every 5th step.)
 
 Run ``python benches/python/bench_render.py`` (``--frames 20`` per configuration, about 2-5 min
 on a loaded 2-core machine); ``--help`` lists the options. The numbers printed depend on the

@@ -3,9 +3,11 @@
 :class:`RGBDRenderer` renders a camera with one ``mjr_render`` and reads colour and depth with
 one ``mjr_readPixels``. It switches off what costs time or corrupts depth (FEASIBILITY.md
 section 2-3): multisampling (``model.vis.quality.offsamples = 0``: with MSAA the single-pass depth
-read-back is wrong by ~2 mm and rendering is 2.3x slower), shadows, reflections and the skybox.
-Depth comes back as metric distance along the optical axis, linearised in float64 from the
-OpenGL depth buffer with ``znear = model.vis.map.znear * model.stat.extent`` and
+read-back is wrong by ~2 mm and rendering is 2.3x slower), shadows, reflections and the skybox,
+and it tessellates primitives coarser than MuJoCo's defaults (`PRIMITIVE_SLICES`; the software
+rasteriser lights every vertex on the CPU). Depth comes back as metric distance along the
+optical axis, linearised in float64 from the OpenGL depth buffer with
+``znear = model.vis.map.znear * model.stat.extent`` and
 ``zfar = model.vis.map.zfar * model.stat.extent``; pixels at the far plane (nothing drawn) are
 invalid (``valid`` False, depth 0). Cameras and conventions are those of
 :mod:`lifd.envs.cameras` (OpenCV camera-from-world extrinsics, pixel-index intrinsics).
@@ -68,6 +70,12 @@ IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 
 _OBJ_GEOM = int(mujoco.mjtObj.mjOBJ_GEOM)
+
+PRIMITIVE_SLICES = 12
+"""Slices of rendered spheres, capsules and cylinders: a 12-gon strays at most
+``r (1 - cos 15 deg)`` = 3.4 % of the radius from the true surface (0.9 mm on a 2.5 cm sphere)."""
+PRIMITIVE_STACKS = 8
+"""Stacks of rendered spheres and capsule caps."""
 
 _MjrRect: TypeAlias = Any  # mujoco.MjrRect
 _GLContext: TypeAlias = Any  # mujoco.GLContext (EGL, OSMesa or GLFW)
@@ -248,8 +256,10 @@ class ViewFrames:
 class RGBDRenderer:
     """Offscreen single-pass RGB-D renderer for one ``mujoco.MjModel``.
 
-    Creating it **changes the model's visual settings**: ``vis.quality.offsamples = 0`` (no MSAA)
-    and the offscreen buffer grows to at least ``width x height``. Shadows, reflections and the
+    Creating it **changes the model's visual settings**: ``vis.quality.offsamples = 0`` (no MSAA),
+    primitives tessellated with at most `PRIMITIVE_SLICES` slices and `PRIMITIVE_STACKS` stacks and
+    one quad per box face (``numquads = 1``), and the offscreen buffer grows to at least
+    ``width x height``. Shadows, reflections and the
     skybox are switched off in its own scene. Sites are hidden unless ``show_sites``.
 
     Example::
@@ -284,7 +294,13 @@ class RGBDRenderer:
         w, h = check_resolution(width, height)
         self.model = model
         self.width, self.height = w, h
-        model.vis.quality.offsamples = 0
+        quality = model.vis.quality
+        quality.offsamples = 0
+        # Coarser tessellation of primitives (MuJoCo's defaults: 28 slices, 16 stacks, 4 quads
+        # per box face side): llvmpipe transforms and lights every vertex on the CPU.
+        quality.numslices = min(int(quality.numslices), PRIMITIVE_SLICES)
+        quality.numstacks = min(int(quality.numstacks), PRIMITIVE_STACKS)
+        quality.numquads = 1
         glob = model.vis.global_
         glob.offwidth = max(int(glob.offwidth), w)
         glob.offheight = max(int(glob.offheight), h)

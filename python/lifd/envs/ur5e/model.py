@@ -516,7 +516,7 @@ def make_spec(config: UR5eConfig | None = None) -> mujoco.MjSpec:
     world.add_geom(
         name="floor",
         type=mujoco.mjtGeom.mjGEOM_PLANE,
-        size=[3.0, 3.0, 0.05],
+        size=[3.0, 3.0, 1.0],  # the 3rd is the rendering grid: at 5 cm it drew 14,400 quads a view
         rgba=[0.55, 0.57, 0.6, 1.0],
     )
     world.add_light(
