@@ -55,6 +55,24 @@ in pairs with superseded commands (two inputs stamped in one output period), whi
 the simulator: only its tick thread is SCHED_FIFO, its session reader threads (which stamp
 inputs) run at normal priority and share its GIL (sim output period max 22-25 ms while our
 client period p99 stayed at 8.5-8.7 ms). A quiet machine or a real arm is still to measure.
+
+Measured again 2026-12-17 (23:57 UTC, run C), after the loop learned to catch up missed
+packages along its trajectory and to restore the mode a stream hold interrupted; same options,
+no other jobs (load average 0.2 before, 2.0 after, the issue's own load included)::
+
+                                         dp125       lifd125       lifd500
+    command latency p50 [ms] (sim)        3.48          0.20          0.13
+    command latency p99 [ms] (sim)        7.47          4.50          0.27
+    command latency max [ms] (sim)        8.55          6.83          5.68
+    state packages (periods)              7499          7504         30010
+    periods without a command             3412             0          1374
+    sequence-echo loss                     n/a             0          1379
+    client period p99 [ms]               36.16          8.41          2.53
+    client deadline misses                3594             0            40
+
+At 125 Hz two of the four targets hold (no period without a command, no echo loss) and two
+do not (p99 4.5 ms, max 6.8 ms, as the simulator's Python reader threads stamp them); lifd500
+ran the whole 60 s without a fault this time.
 """
 
 from __future__ import annotations
