@@ -6,56 +6,16 @@
 //!
 //! This file holds a single test so that no other test thread allocates while it counts; the
 //! counter is per thread anyway.
-// A `GlobalAlloc` impl is `unsafe` by definition; this one only forwards to `System`.
-#![allow(unsafe_code)]
-
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
 use lifd_core::control::kinematics::{Joints, Kinematics};
 use lifd_core::control::looper::core::{Command, Core, CoreConfig, LoopMode, Observation};
 use lifd_core::control::looper::targets::Workspace;
 use lifd_core::control::trajectory::JointLimits;
 
-struct Counting;
-
-thread_local! {
-    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
-}
-
-fn count() {
-    // `try_with`: never panic inside the allocator, even while a thread is torn down.
-    let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
-}
-
-// SAFETY: every method forwards to `System` with the caller's arguments unchanged.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        count();
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        count();
-        unsafe { System.alloc_zeroed(layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        count();
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
+mod support;
+use support::{allocations, Counting};
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;
-
-fn allocations() -> u64 {
-    ALLOCATIONS.with(Cell::get)
-}
 
 const HOME: Joints = [0.0, -1.5, 1.5, -1.5, -1.5, 0.0];
 const OFFSET: f64 = 1000.0;
