@@ -70,9 +70,27 @@ no other jobs (load average 0.2 before, 2.0 after, the issue's own load included
     client period p99 [ms]               36.16          8.41          2.53
     client deadline misses                3594             0            40
 
-At 125 Hz two of the four targets hold (no period without a command, no echo loss) and two
-do not (p99 4.5 ms, max 6.8 ms, as the simulator's Python reader threads stamp them); lifd500
-ran the whole 60 s without a fault this time.
+At 125 Hz two of the four targets held (no period without a command, no echo loss) and two
+did not (p99 4.5 ms, max 6.8 ms). The late commands came every ~0.25 s, unrelated to the 10 Hz
+policy: they were the simulator's RTDE reader threads (normal priority, stamping each input)
+waiting for a core behind the busy process and the GIL spinner. With ``--rt-priority`` the
+simulator now runs those threads SCHED_FIFO as well (a real controller answers in real time);
+a 20 s lifd125 check then gave p99 0.29 ms, max 0.40 ms. Run D (00:17 UTC, same options)::
+
+                                         dp125       lifd125       lifd500
+    command latency p50 [ms] (sim)        4.05          0.16          0.11
+    command latency p99 [ms] (sim)        7.98          0.33          0.23
+    command latency max [ms] (sim)        8.47          4.85          2.92
+    state packages (periods)              7499          7569         30286
+    periods without a command             3497             1            20
+    sequence-echo loss                     n/a             2            18
+    client period p99 [ms]               36.09          8.63          2.29
+    client deadline misses                3751             2            51
+
+The latency targets hold at 125 Hz (p99 0.33 < 2 ms, max 4.85 < 6 ms); the one period without a
+command and the two lost echoes came with a stall of the simulator's own tick thread (output
+period max 13.3 ms, tick interval max 11.3 ms), so runs C and D together say: zero when the
+simulator keeps its clock, not guaranteed when it does not.
 """
 
 from __future__ import annotations

@@ -88,7 +88,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=0,
         metavar="N",
-        help="run the tick thread SCHED_FIFO at priority N (needs CAP_SYS_NICE; default off)",
+        help="run the tick thread and the RTDE reader threads SCHED_FIFO at priority N (needs "
+        "CAP_SYS_NICE; default off)",
     )
     flt = parser.add_argument_group("fault injection")
     flt.add_argument("--reject-v2", action="store_true", help="refuse RTDE protocol 2")

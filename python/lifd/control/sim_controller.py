@@ -63,6 +63,16 @@ log = logging.getLogger("lifd.sim")
 # --- the controller ---------------------------------------------------------------------------
 
 
+def realtime_thread(priority: int, what: str) -> None:
+    """Put the calling thread under SCHED_FIFO at ``priority`` (0: leave it; refused: warn)."""
+    if priority <= 0:
+        return
+    try:  # pid 0: this thread only
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as e:
+        log.warning("%s keeps the normal scheduler (SCHED_FIFO %d: %s)", what, priority, e)
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
     """Options of the simulated controller.
@@ -75,8 +85,10 @@ class ControllerConfig:
         servo_accel: acceleration clamp of the servoj reference [rad/s²].
         version: override of the ``v`` reply (major, minor, bugfix, build); None: the series'.
         realtime: pace ticks on the wall clock; False runs only through `Controller.run_ticks`.
-        rt_priority: SCHED_FIFO priority (1-99) of the tick thread; 0 keeps the normal
-            scheduler. Needs CAP_SYS_NICE; without it a warning is logged and ticks run normally.
+        rt_priority: SCHED_FIFO priority (1-99) of the tick thread and of the RTDE sessions'
+            reader threads (a real controller answers its clients in real time too); 0 keeps
+            the normal scheduler. Needs CAP_SYS_NICE; without it a warning is logged and the
+            threads run normally.
     """
 
     series: Series = E_SERIES
@@ -197,12 +209,7 @@ class Controller:
         return self._timing.summary(self.tick_dt)
 
     def _run(self) -> None:
-        prio = self.config.rt_priority
-        if prio > 0:
-            try:  # pid 0: this thread only
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-            except (OSError, AttributeError) as e:
-                log.warning("tick thread keeps the normal scheduler (SCHED_FIFO %d: %s)", prio, e)
+        realtime_thread(self.config.rt_priority, "tick thread")
         period = self.tick_dt
         deadline = time.perf_counter()
         while not self._stop.is_set():

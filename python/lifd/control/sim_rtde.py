@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, ClassVar
 from lifd.control import rtde_wire as w
 from lifd.control import sim_timing
 from lifd.control.rtde_wire import PackageType as T
+from lifd.control.sim_controller import realtime_thread
 from lifd.control.sim_state import OUTPUT_GETTERS, Getter, Snapshot
 
 if TYPE_CHECKING:
@@ -179,6 +180,8 @@ class RtdeSession:
     # -- the reader thread --
 
     def _serve(self) -> None:
+        priority = self.server.controller.config.rt_priority
+        realtime_thread(priority, f"RTDE session {self.sid} reader")
         reader = w.PackageReader()
         try:
             if "connect" in self.server.faults.text_at:
