@@ -90,7 +90,10 @@ a 20 s lifd125 check then gave p99 0.29 ms, max 0.40 ms. Run D (00:17 UTC, same 
 The latency targets hold at 125 Hz (p99 0.33 < 2 ms, max 4.85 < 6 ms); the one period without a
 command and the two lost echoes came with a stall of the simulator's own tick thread (output
 period max 13.3 ms, tick interval max 11.3 ms), so runs C and D together say: zero when the
-simulator keeps its clock, not guaranteed when it does not.
+simulator keeps its clock, not guaranteed when it does not. Two more runs the same evening:
+E (lifd cases only) lifd125 p99 0.26 ms, max 0.78 ms, 0 periods without a command, 0 echo loss
+(all four targets); F (all cases) lifd125 p99 0.34 ms, max 11.51 ms with an 18.6 ms simulator
+output gap (its tick max 14.3 ms), 0 and 0; dp125 p99 7.71 ms, 3490 periods without a command.
 """
 
 from __future__ import annotations
