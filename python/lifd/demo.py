@@ -85,6 +85,8 @@ class DemoScale:
         max_steps: rollout step limit (UR5e; the expert's OM demos take 53-60 steps).
         occlusion: the occluded fraction of the policy image in the occlusion arm.
         view_every: training views every k-th demo step.
+        scene: the UR5e nuisance variation of demos and rollouts (`lifd.envs.suite`): ``plain``
+            (fixed lighting, no distractors) or ``full``; MetaWorld runs always use ``full``.
     """
 
     name: str
@@ -103,6 +105,7 @@ class DemoScale:
     max_steps: int
     occlusion: float
     view_every: int = 5
+    scene: str = "plain"
 
 
 SCALES: dict[str, DemoScale] = {
@@ -183,6 +186,11 @@ class DemoSettings:
     def tasks(self) -> tuple[str, ...]:
         """The suite's demo task(s)."""
         return DEMO_TASKS[self.suite]
+
+    @property
+    def scene(self) -> str:
+        """The scene setting of demos and rollouts: the scale's on UR5e, ``full`` on MetaWorld."""
+        return self.scale.scene if self.suite == "ur5e" else "full"
 
     @property
     def coding(self) -> str:
@@ -308,6 +316,7 @@ def phase_data(s: DemoSettings) -> dict[str, Any]:
         view_every=s.scale.view_every,
         workers=min(s.workers, s.scale.demos),
         seed=s.seed,
+        scene=s.scene,
     )
     summary = generate(cfg, s.out / "demos", progress=s.progress)
     if summary.failed:
@@ -505,6 +514,7 @@ def phase_eval(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
         resolution=(size, size),
         view_resolution=(size, size),
         max_steps=s.scale.max_steps if s.suite == "ur5e" else None,
+        scene=s.scene,
     )
     env = DemoEnv(spec, s.scale.max_steps)
     model = str(s.out / "model")
@@ -631,6 +641,9 @@ def phase_report(s: DemoSettings, phases: _Phases, wall: float) -> dict[str, Any
     return {**verdict, "table": table}
 
 
+_SCENE_NOTE = {"plain": ": fixed lighting, no distractors"}
+
+
 def _label(pert: Mapping[str, Any]) -> str:
     occ = float(pert.get("occlusion") or 0.0)
     return f"occlusion {occ:.0%}" if occ > 0 else "none"
@@ -647,7 +660,8 @@ def _markdown(
         f"# lifd demo ({sc.name} scale, {s.suite}: {', '.join(s.tasks)})",
         "",
         f"Scale: {data['episodes']} expert demos ({data['steps']} steps, mean length "
-        f"{data['mean_length']:.1f}); training steps look {sc.look_steps} (x{sc.look_batch} "
+        f"{data['mean_length']:.1f}; scene `{s.scene}`{_SCENE_NOTE.get(s.scene, '')}); "
+        f"training steps look {sc.look_steps} (x{sc.look_batch} "
         f"scenes), teacher {sc.teacher_steps}, Imagine {sc.imagine_steps}, policy "
         f"{sc.policy_steps} (batch {sc.batch_size}, window {sc.window}); evaluation "
         f"{sc.seeds} seeds x {sc.rollouts} rollouts per task and method (matched episodes), "

@@ -80,7 +80,7 @@ class SpawnSuite:
     def instruction(self, task, info=None):
         return f"do {task}"
 
-    def make_env(self, task, resolution, views, view_resolution):
+    def make_env(self, task, resolution, views, view_resolution, scene="full"):
         return _Env(task, resolution)
 
     def reset(self, env, seed):

@@ -71,6 +71,7 @@ class FakeSuite:
     proprio_dim = 3
     action_dim = 2
     cameras = ("front", "top", "side")
+    scenes = ("full", "plain")
 
     def tasks(self):
         return ("A", "B")
@@ -83,7 +84,7 @@ class FakeSuite:
     def instruction(self, task, info=None):
         return info["instruction"] if info else f"do {task}"
 
-    def make_env(self, task, resolution, views, view_resolution):
+    def make_env(self, task, resolution, views, view_resolution, scene="full"):
         return FakeEnv(task, resolution, views)
 
     def reset(self, env, seed):
@@ -188,8 +189,12 @@ def test_resume_skips_finished_demos_and_refuses_other_settings(tmp_path):
     assert generate(_cfg(demos=3), out, progress=False).written == 0  # nothing left to do
     with pytest.raises(ConfigError, match="--seed 0"):
         generate(_cfg(seed=5), out, progress=False)
-    with pytest.raises(ConfigError, match=r"--views front,top, not .* --views top,front"):
+    with pytest.raises(ConfigError, match=r"--views front,top --scene full, not .* --views top,f"):
         generate(_cfg(views=("top", "front")), out, progress=False)  # same shapes, other order
+    with pytest.raises(ConfigError, match=r"--scene full, not .* --scene plain"):
+        generate(_cfg(scene="plain"), out, progress=False)
+    with pytest.raises(ConfigError, match=r"scene must be one of \['full', 'plain'\]"):
+        generate(_cfg(scene="dim"), tmp_path / "other", progress=False)
     with pytest.raises(ConfigError, match="other fields"):
         generate(_cfg(resolution=(24, 24)), out, progress=False)
 
@@ -298,3 +303,31 @@ def test_a_real_ur5e_demo(tmp_path):
     )
     assert np.allclose(views["extrinsics"][0, :, 3], [0, 0, 0, 1])
     assert get_suite("ur5e").proprio_dim == 13
+
+
+def test_the_ur5e_plain_scene_keeps_the_task_variation_and_drops_the_nuisances():
+    pytest.importorskip("mujoco")
+    suite = get_suite("ur5e")
+    assert suite.scenes == ("full", "plain")
+    envs = {s: suite.make_env("OM", (32, 32), ("front",), (32, 32), scene=s) for s in suite.scenes}
+    try:
+        drawn = {}
+        for scene, env in envs.items():
+            drawn[scene] = []
+            for seed in range(6):
+                suite.reset(env, seed)
+                drawn[scene].append(env.variation)
+    finally:
+        for env in envs.values():
+            env.close()
+    plain, full = drawn["plain"], drawn["full"]
+    assert all(v.distractors == () for v in plain)
+    assert len({v.lighting for v in plain}) == 1  # one fixed neutral lighting
+    assert sum(len(v.distractors) for v in full) > 0
+    assert len({v.lighting for v in full}) == 6
+    # The task's own variation is the same draw in both scenes: the bowl and block poses.
+    for p, f in zip(plain, full, strict=True):
+        assert p.task == f.task
+    assert len({v.task.bowl_xy for v in plain}) == 6
+    with pytest.raises(ConfigError, match=r"scene must be one of \['full', 'plain'\]"):
+        suite.make_env("OM", (32, 32), ("front",), (32, 32), scene="dark")

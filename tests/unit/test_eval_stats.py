@@ -98,3 +98,22 @@ def test_env_spec_and_task_names_are_checked_before_any_world_is_built():
         suite_tasks("ur5e", "OM,om")
     with pytest.raises(ConfigError, match="suite"):
         suite_tasks("nowhere")
+
+
+def test_an_env_spec_scene_reaches_the_world():
+    pytest.importorskip("mujoco")
+    from lifd.eval.envs import EnvSpec
+
+    counts = {}
+    for scene in ("full", "plain"):
+        env = EnvSpec(resolution=(32, 32), view_resolution=(32, 32), scene=scene).make("OM")
+        try:
+            counts[scene] = 0
+            for seed in range(4):
+                env.reset(seed)
+                counts[scene] += len(env.env.variation.distractors)
+        finally:
+            env.close()
+    assert counts["plain"] == 0 < counts["full"]
+    with pytest.raises(ConfigError, match="scene must be one of"):
+        EnvSpec(suite="ur5e", scene="noir").make("OM")

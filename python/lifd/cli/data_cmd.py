@@ -42,6 +42,12 @@ def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action i
     gen.add_argument(
         "--view-every", type=int, default=5, help="training views every k-th step (default 5)"
     )
+    gen.add_argument(
+        "--scene",
+        default="full",
+        help="nuisance variation: 'full' (default) or, UR5e only, 'plain' (fixed lighting, no "
+        "distractors)",
+    )
     gen.add_argument("--workers", type=int, default=1, help="rendering processes (default 1)")
     gen.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
     gen.add_argument(
@@ -83,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         seed=args.seed,
         max_attempts=args.max_attempts,
+        scene=args.scene,
     )
     summary = generate(config, args.out, progress=not args.quiet)
     print(

@@ -75,6 +75,12 @@ def add_run_arguments(
         "--view-resolution", default=None, help="teacher view size (default: --resolution)"
     )
     parser.add_argument("--max-steps", type=int, default=None, help="episode step limit")
+    parser.add_argument(
+        "--scene",
+        default="full",
+        help="nuisance variation: 'full' (default) or, UR5e only, 'plain' (fixed lighting, no "
+        "distractors); use what the policy was trained on",
+    )
     parser.add_argument("--teacher", default=None, help="checkpoint whose teacher gives S*_t")
     parser.add_argument("--steps", type=int, default=None, help="J, RF steps of checkpoints")
     parser.add_argument("--device", default="cpu", help="torch device of checkpoints (cpu)")
@@ -167,6 +173,7 @@ def run_settings(
         view_resolution=views,
         max_steps=args.max_steps if args.max_steps is not None else max_steps,
         stop_on_success=stop_on_success,
+        scene=args.scene,
     )
     out = Path(args.out)
     record = RecordOptions(

@@ -43,7 +43,15 @@ from numpy.typing import NDArray
 
 from lifd.data.schema import SCHEMA_VERSION, DemoMeta, demo_fields, parse_resolution, write_demo
 from lifd.data.store import EpisodeStore, Field
-from lifd.envs.suite import Expert, Suite, SuiteEntry, SuiteEnv, load_suite, suite_entry
+from lifd.envs.suite import (
+    Expert,
+    Suite,
+    SuiteEntry,
+    SuiteEnv,
+    check_scene,
+    load_suite,
+    suite_entry,
+)
 from lifd.errors import ConfigError, LifdError, SchemaMismatchError, StoreIOError
 
 __all__ = [
@@ -86,6 +94,8 @@ class GenerateConfig:
         workers: processes rendering episodes.
         seed: the generator's seed.
         max_attempts: expert episodes tried per demo before giving up on it.
+        scene: the suite's scene setting (`lifd.envs.suite.Suite.scenes`; UR5e ``"full"`` or
+            ``"plain"``), stored in each episode's metadata as ``scene``.
     """
 
     suite: str = "ur5e"
@@ -98,6 +108,7 @@ class GenerateConfig:
     workers: int = 1
     seed: int = 0
     max_attempts: int = 10
+    scene: str = "full"
 
     def __post_init__(self) -> None:
         """Checks the numbers and sizes (names are checked against the suite by `generate`)."""
@@ -263,7 +274,9 @@ class _Worker:
     def run(self, job: _Job) -> EpisodeData:
         cfg = self.config
         if job.task not in self.envs:
-            env = self.suite.make_env(job.task, cfg.resolution, self.views, cfg.views_size)
+            env = self.suite.make_env(
+                job.task, cfg.resolution, self.views, cfg.views_size, scene=cfg.scene
+            )
             self.envs[job.task] = (env, self.suite.make_expert(env))
         env, expert = self.envs[job.task]
         first = demo_seed(cfg.seed, job.task, job.index)
@@ -306,6 +319,7 @@ def _run_job(job: _Job) -> EpisodeData:
 def _resolve(config: GenerateConfig) -> tuple[SuiteEntry, Suite, tuple[str, ...], tuple[str, ...]]:
     entry = suite_entry(config.suite)
     suite = load_suite(entry)
+    check_scene(suite, config.scene)
     names = config.tasks or suite.tasks()
     tasks = tuple(suite.resolve_task(t) for t in names)
     if len(set(tasks)) != len(tasks):
@@ -343,13 +357,14 @@ def _done_jobs(
         meta = DemoMeta.from_dict(store.meta(i))
         if meta.suite != suite.name:
             continue
-        stored = (meta.base_seed, meta.view_every, meta.cameras)
-        if stored != (config.seed, config.view_every, views):
+        scene = str(meta.extra.get("scene", "full"))
+        stored = (meta.base_seed, meta.view_every, meta.cameras, scene)
+        if stored != (config.seed, config.view_every, views, config.scene):
             raise ConfigError(
                 f"{store.path} was generated with --seed {meta.base_seed} --view-every "
-                f"{meta.view_every} --views {','.join(meta.cameras)}, not --seed {config.seed} "
-                f"--view-every {config.view_every} --views {','.join(views)}; resume with the "
-                "same settings or choose another --out"
+                f"{meta.view_every} --views {','.join(meta.cameras)} --scene {scene}, not --seed "
+                f"{config.seed} --view-every {config.view_every} --views {','.join(views)} "
+                f"--scene {config.scene}; resume with the same settings or choose another --out"
             )
         done.add((meta.task, meta.index))
     return done
@@ -380,7 +395,7 @@ def _write(
         base_seed=config.seed,
         lifd_version=__version__,
         schema_version=SCHEMA_VERSION,
-        extra=data.extras,
+        extra={**data.extras, "scene": config.scene},
     )
     try:
         return write_demo(store, meta, data.steps, data.views)

@@ -11,6 +11,12 @@ Built in: ``"ur5e"`` (:class:`UR5eSuite`, the four tabletop families OM/SA/HTR/L
 worlds add a line to `_BUILTIN` (``name -> "module:attribute"``, imported on first use, so
 spawned worker processes find it too) or call :func:`register_suite` at run time.
 
+A suite also names its *scenes* (``Suite.scenes``, the default first): how much of the world's
+nuisance variation an episode draws. The UR5e suite has ``"full"`` (every variation of the
+module docstring of `lifd.envs.ur5e.tasks`) and ``"plain"`` (the task's own variations and the
+arm's start jitter, with fixed neutral lighting and no distractors: what a small dataset can
+cover, see `lifd.demo`); MetaWorld has ``"full"`` only.
+
 Environments keep the Gymnasium API and add ``render_views`` (:class:`SuiteEnv`); an episode
 is seeded through :meth:`Suite.reset` rather than ``env.reset(seed=...)``, because some worlds
 (MetaWorld v3) ignore the reset seed and need their own way to make episode ``seed`` repeatable.
@@ -37,6 +43,7 @@ __all__ = [
     "SuiteEntry",
     "SuiteEnv",
     "UR5eSuite",
+    "check_scene",
     "get_suite",
     "load_suite",
     "register_suite",
@@ -96,12 +103,14 @@ class Suite(Protocol):
         proprio_dim: P of the stored ``proprio``.
         action_dim: A of the stored ``action``.
         cameras: the training-view names the world has, the anchor (policy view) first.
+        scenes: the scene settings `make_env` accepts, the default first.
     """
 
     name: str
     proprio_dim: int
     action_dim: int
     cameras: tuple[str, ...]
+    scenes: tuple[str, ...]
 
     def tasks(self) -> tuple[str, ...]:
         """Every task name, in canonical spelling."""
@@ -121,11 +130,12 @@ class Suite(Protocol):
         resolution: tuple[int, int],
         views: Sequence[str],
         view_resolution: tuple[int, int],
+        scene: str = "full",
     ) -> SuiteEnv:
         """An environment for ``task``: policy RGB at ``resolution`` (W, H), ``views`` renderable.
 
         Raises:
-            ConfigError: an unknown task, view or an impossible resolution.
+            ConfigError: an unknown task, view or scene, or an impossible resolution.
         """
         ...
 
@@ -224,6 +234,16 @@ def get_suite(name: str) -> Suite:
     return load_suite(suite_entry(name))
 
 
+def check_scene(suite: Suite, scene: str) -> str:
+    """``scene`` if ``suite`` has it; raises ConfigError naming the suite's scenes."""
+    scenes = tuple(getattr(suite, "scenes", ("full",)))
+    if scene not in scenes:
+        raise ConfigError(
+            f"scene must be one of {list(scenes)} for suite {suite.name!r}, got {scene!r}"
+        )
+    return scene
+
+
 # --------------------------------------------------------------------------------------------
 # The UR5e tabletop suite.
 # --------------------------------------------------------------------------------------------
@@ -240,6 +260,7 @@ class UR5eSuite:
     name = "ur5e"
     proprio_dim = 13
     action_dim = 7
+    scenes: tuple[str, ...] = ("full", "plain")
 
     def __init__(self) -> None:
         from lifd.envs.cameras import VIEW_NAMES
@@ -274,16 +295,22 @@ class UR5eSuite:
         resolution: tuple[int, int],
         views: Sequence[str],
         view_resolution: tuple[int, int],
+        scene: str = "full",
     ) -> UR5eTabletopEnv:
-        """A `UR5eTabletopEnv` rendering ``front`` at ``resolution`` and views at their size."""
+        """A `UR5eTabletopEnv` rendering ``front`` at ``resolution`` and views at their size.
+
+        ``scene="plain"`` fixes the lighting (neutral) and draws no distractors.
+        """
         from lifd.envs.ur5e.env import EnvConfig, UR5eTabletopEnv
         from lifd.envs.ur5e.tasks import SceneConfig
 
+        check_scene(self, scene)
         unknown = [v for v in views if v not in self.cameras]
         if unknown:
             raise ConfigError(f"unknown UR5e views {unknown}; the rig has {list(self.cameras)}")
-        scene = SceneConfig(image_size=resolution, view_size=view_resolution)
-        return UR5eTabletopEnv(self.resolve_task(task), EnvConfig(rgb=True, scene=scene))
+        plain = {"distractors": (0, 0), "vary_lighting": False} if scene == "plain" else {}
+        config = SceneConfig(image_size=resolution, view_size=view_resolution, **plain)
+        return UR5eTabletopEnv(self.resolve_task(task), EnvConfig(rgb=True, scene=config))
 
     def reset(self, env: SuiteEnv, seed: int) -> tuple[Obs, Info]:
         """``env.reset(seed=seed)``."""

@@ -139,6 +139,7 @@ class EnvSpec:
     views: tuple[str, ...] | None = None
     max_steps: int | None = None
     stop_on_success: bool = True
+    scene: str = "full"
 
     def __post_init__(self) -> None:
         """Check the sizes and the step limit (raises `lifd.errors.ConfigError`)."""
@@ -170,7 +171,9 @@ class SuiteEvalEnv:
         self.suite = get_suite(spec.suite)
         self.task = self.suite.resolve_task(task)
         self.views = tuple(spec.views) if spec.views is not None else tuple(self.suite.cameras)
-        env: Any = self.suite.make_env(self.task, spec.resolution, self.views, spec.view_resolution)
+        env: Any = self.suite.make_env(
+            self.task, spec.resolution, self.views, spec.view_resolution, scene=spec.scene
+        )
         if spec.max_steps is not None or not spec.stop_on_success:
             env = self._with_episode_options(env, spec)
         self.env = env

@@ -30,6 +30,7 @@ from lifd.envs.cameras import (
 from lifd.envs.metaworld.env import MetaWorldConfig, MetaWorldEnv
 from lifd.envs.metaworld.experts import MetaWorldExpert
 from lifd.envs.metaworld.tasks import TASKS, UNRELIABLE_EXPERTS, instruction, resolve_task
+from lifd.envs.suite import check_scene
 from lifd.errors import ConfigError
 
 __all__ = ["SUITE_NAME", "MetaWorldSuite", "register"]
@@ -46,11 +47,13 @@ class MetaWorldSuite:
         proprio_dim: 4.
         action_dim: 4.
         cameras: the seven rig views, ``front`` first.
+        scenes: ``("full",)``: MetaWorld's own layouts, nothing else varies.
     """
 
     name = SUITE_NAME
     proprio_dim = 4
     action_dim = 4
+    scenes: tuple[str, ...] = ("full",)
 
     def __init__(self) -> None:
         self.cameras: tuple[str, ...] = tuple(VIEW_NAMES)
@@ -75,13 +78,15 @@ class MetaWorldSuite:
         resolution: tuple[int, int],
         views: Sequence[str],
         view_resolution: tuple[int, int],
+        scene: str = "full",
     ) -> MetaWorldEnv:
         """A `MetaWorldEnv`: policy RGB at ``resolution`` (W, H), views at ``view_resolution``.
 
         Raises:
-            ConfigError: An unknown task or view, or a bad resolution.
+            ConfigError: An unknown task, view or scene, or a bad resolution.
             MetaWorldUnavailableError: ``metaworld`` does not import.
         """
+        check_scene(self, scene)
         unknown = [v for v in views if v not in self.cameras]
         if unknown:
             raise ConfigError(
