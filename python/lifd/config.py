@@ -435,6 +435,10 @@ class ImagineConfig(ConfigSection):
     # Sampling of the flow progress u during training (DESIGN: uniform on [0, 1] unless a
     # config says otherwise; "logit_normal" is the offered alternative).
     u_sampling: Literal["uniform", "logit_normal"] = "uniform"
+    # (u, X_0) draws per target and training step (ours): eq. 6's expectation over u and the
+    # noise estimated from this many draws instead of one, for less gradient noise when a batch
+    # holds few targets (the tiny preset: a CPU batch has ~26; see lifd.imagine.model).
+    flow_draws: int = 1
 
     def _validate(self) -> None:
         self._require(0.0 <= self.alpha_min <= 1.0, "alpha_min", "must be in [0, 1]")
@@ -445,7 +449,13 @@ class ImagineConfig(ConfigSection):
             f"must be <= imagine.alpha_max ({self.alpha_max})",
         )
         self._positive(
-            "dit_depth", "dit_heads", "mlp_ratio", "memory_heads", "time_embed_dim", "euler_steps"
+            "dit_depth",
+            "dit_heads",
+            "mlp_ratio",
+            "memory_heads",
+            "time_embed_dim",
+            "euler_steps",
+            "flow_draws",
         )
         self._require(self.time_embed_dim % 2 == 0, "time_embed_dim", "must be even (sin, cos)")
         self._require(0.0 <= self.p_drop < 1.0, "p_drop", "must be in [0, 1)")
@@ -724,7 +734,12 @@ def _tiny() -> LifdConfig:
         ),
         teacher=TeacherConfig(num_queries=16, depth=2, num_heads=4, predictor_hidden=128),
         imagine=ImagineConfig(
-            dit_depth=2, dit_heads=4, memory_heads=4, time_embed_dim=64, euler_steps=10
+            dit_depth=2,
+            dit_heads=4,
+            memory_heads=4,
+            time_embed_dim=64,
+            euler_steps=10,
+            flow_draws=4,
         ),
         focus=FocusConfig(num_slots=4, iterations=3, mlp_hidden=128),
         policy=PolicyConfig(hidden_sizes=(128, 128)),

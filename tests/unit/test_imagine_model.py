@@ -103,6 +103,31 @@ def test_loss_is_reproducible_and_dropout_only_in_training():
     assert none.item() == kept.item()
 
 
+def test_flow_draws_average_k_independent_draws_per_target():
+    single = dataclasses.replace(BASE, imagine=dataclasses.replace(BASE.imagine, flow_draws=1))
+    assert BASE.imagine.flow_draws == 4  # the tiny preset's CPU batches hold few targets
+    k4, k1 = make(BASE).train(), make(single).train()
+    k1.load_state_dict(k4.state_dict())
+    ctx, target = context(k4, 3), randn(3, M, D, seed=5)
+    # K draws per target are the batch repeated K times, each copy with its own u, X_0, dropout.
+    drawn = k4.loss(ctx.lst, ctx.readout, target, generator=gen(2))
+    repeated = [x.repeat(4, 1, 1) for x in (ctx.lst, ctx.readout, target)]
+    assert drawn.item() == pytest.approx(k1.loss(*repeated, generator=gen(2)).item(), rel=1e-6)
+    assert drawn.item() != pytest.approx(
+        k1.loss(ctx.lst, ctx.readout, target, generator=gen(2)).item()
+    )
+    # A given drop mask follows its sample into every copy; given u and noise mean one draw.
+    mask = torch.tensor([True, False, False])
+    masked = k4.loss(ctx.lst, ctx.readout, target, generator=gen(3), drop_mask=mask)
+    expected = k1.loss(*repeated, generator=gen(3), drop_mask=mask.repeat(4))
+    assert masked.item() == pytest.approx(expected.item(), rel=1e-6)
+    kw = {"u": torch.tensor([0.2, 0.5, 0.9]), "noise": randn(3, M, D, seed=7)}
+    k4.eval()
+    k1.eval()
+    one = k1.loss(ctx.lst, ctx.readout, target, **kw).item()
+    assert k4.loss(ctx.lst, ctx.readout, target, **kw).item() == pytest.approx(one, rel=1e-6)
+
+
 @pytest.mark.parametrize(
     "flags",
     [{}, {"no_cfg": True}, {"no_anchor": True}, {"no_memory": True}],

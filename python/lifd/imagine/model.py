@@ -179,7 +179,9 @@ class Imagine(nn.Module):
 
         RF (eq. 6): draw ``u`` and noise ``X_0``, regress ``v_theta(X(u), u, C_t(u))`` on
         ``S* - X_0``; in training mode each sample's condition is dropped with probability
-        ``p_drop``. FiLM-only: MSE of the readout to ``S*``.
+        ``p_drop``. With ``imagine.flow_draws`` K > 1 (and neither ``u`` nor ``noise`` given)
+        each target gets K independent draws of ``u``, ``X_0`` and the dropout, and the loss is
+        their mean. FiLM-only: MSE of the readout to ``S*``.
 
         Args:
             lst: (B, N, d) current LST ``T_t``.
@@ -204,6 +206,15 @@ class Imagine(nn.Module):
             return F.mse_loss(self._film_readout(lst, readout), target)
         assert self.dit is not None
         device = lst.device
+        draws = self.config.imagine.flow_draws
+        if draws > 1 and u is None and noise is None:
+            # K draws of (u, X_0) per target: the batch repeated K times (sample i's copies at
+            # i, i + B, ...); a given drop mask applies to every copy of its sample.
+            lst, readout, target = (x.repeat(draws, 1, 1) for x in (lst, readout, target))
+            if drop_mask is not None:
+                check_batch_vector("drop_mask", drop_mask, b)
+                drop_mask = drop_mask.repeat(draws)
+            b *= draws
         if u is None:
             u = sample_flow_time(
                 b, self.config.imagine.u_sampling, generator=generator, device=device
