@@ -284,3 +284,40 @@ def test_a_checkpoint_runs_through_deploy(sim, tmp_path):
     ep = EpisodeStore.open(out / "episodes").episode(0)
     assert ep["rgb"].shape == (3, 96, 96, 3)
     assert np.isfinite(ep["action"]).all()
+
+
+def test_the_loop_reads_the_gripper_opening_from_its_register(sim):
+    from lifd.control.robot import UR5eController
+    from lifd.control.sim_task import GRIPPER_REGISTER
+    from lifd.deploy.gripper import RtdeGripper
+
+    kw = {
+        "rtde_port": sim.rtde,
+        "script_port": sim.script,
+        "dashboard_port": sim.dashboard,
+        "silence_fault": float(TOLERANT),
+    }
+    with UR5eController(HOST, **kw) as robot:
+        assert robot.state().gripper is None
+    with UR5eController(HOST, gripper_register=GRIPPER_REGISTER, **kw) as robot:
+        gripper = RtdeGripper(HOST, sim.rtde)
+        try:
+            start = robot.state().gripper
+            assert start is not None
+            assert start == pytest.approx(gripper.opening(), abs=0.05)
+            target = 0.0 if start > 0.5 else 1.0
+            gripper.command(target)
+            deadline = time.monotonic() + 10.0
+            while abs(robot.state().gripper - target) > 0.1 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert robot.state().gripper == pytest.approx(target, abs=0.1)
+            assert robot.state().gripper == pytest.approx(gripper.opening(), abs=0.05)
+            gripper.command(start)  # as the other tests found it
+            deadline = time.monotonic() + 10.0
+            while abs(robot.state().gripper - start) > 0.1 and time.monotonic() < deadline:
+                time.sleep(0.05)
+        finally:
+            gripper.close()
+        history = robot.history()
+        assert np.isfinite(history["gripper"]).all()
+        assert history["gripper"].min() < 0.5 < history["gripper"].max()

@@ -114,6 +114,11 @@ def test_unreachable_controller_raises_connection_error():
         ({"lookahead": 0.5}, "lookahead"),
         ({"gain": 10.0}, "gain"),
         ({"register_base": 40}, "register base"),
+        ({"gripper_register": 48}, "gripper_register must be an output double register"),
+        ({"gripper_register": True}, "gripper_register must be an output double register"),
+        ({"gripper_register": 2.0}, "gripper_register must be an output double register"),
+        # The servo program writes its echo time to output double register 24 (the base).
+        ({"gripper_register": 24}, r"does not write \(output_double_register_24\), got 24"),
     ],
 )
 def test_bad_controller_parameters_fail_before_connecting(kwargs, match):

@@ -74,6 +74,18 @@ class RobotFaultError(RobotError, RuntimeError):
     """
 
 
+def _gripper_register(value: object) -> int | None:
+    """``value`` as an output register number in 0..47, or None; else InvalidInputError."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or not 0 <= value <= 47:
+        raise InvalidInputError(
+            f"gripper_register must be an output double register number in 0..47 or None, "
+            f"got {value!r}"
+        )
+    return int(value)
+
+
 def _vector(value: ArrayLike | float, n: int, name: str) -> tuple[float, ...]:
     """A scalar broadcast to n values, or an (n,) array; finite floats."""
     a = np.asarray(value, dtype=np.float64)
@@ -181,7 +193,8 @@ class RobotState:
         tcp_pose: measured TCP pose (x, y, z [m], rotation vector [rad]), (6,).
         commanded_q, commanded_qd, commanded_qdd: the command computed this tick (the servoj
             target one period later) [rad, rad/s, rad/s^2], (6,).
-        gripper: gripper opening in [0, 1], or None (the RTDE loop has no gripper channel).
+        gripper: the gripper opening read from ``gripper_register`` (the task simulator's
+            register 40: [0, 1]), or None when the controller was opened without one.
         mode: ``running``, ``braking``, ``hold``, ``fault`` or ``shutting_down``.
         fault: the fault in force (text) or None.
         clock_offset: estimated host minus controller time [s].
@@ -305,6 +318,9 @@ class UR5eController:
         silence_hold, silence_fault: stream gaps [periods] after which the loop holds (1.5)
             and faults (3); raise the fault threshold only for a simulator on an overloaded
             machine.
+        gripper_register: an output double register (0..47, outside the servo program's) the
+            loop reads every tick as ``state().gripper``: 40 on ``lifd sim-robot --task``,
+            wherever a real arm's URScript forwards its gripper; None (default) reads none.
 
     The connection opens in the constructor (or `__enter__`); `close` is idempotent.
 
@@ -332,6 +348,7 @@ class UR5eController:
         connect_timeout: float = 3.0,
         silence_hold: float = 1.5,
         silence_fault: float = 3.0,
+        gripper_register: int | None = None,
     ) -> None:
         self.limits = limits or ControlLimits()
         self.frequency = float(frequency)
@@ -358,6 +375,7 @@ class UR5eController:
             silence_hold=silence_hold,
             silence_fault=silence_fault,
             rt_priority=self.limits.rt_priority,
+            gripper_register=_gripper_register(gripper_register),
         )
 
     @property
@@ -455,7 +473,7 @@ class UR5eController:
             commanded_q=np.asarray(d["commanded_q"]),
             commanded_qd=np.asarray(d["commanded_qd"]),
             commanded_qdd=np.asarray(d["commanded_qdd"]),
-            gripper=None,
+            gripper=None if math.isnan(g := d["gripper"][0]) else g,
             mode=self._loop.mode(),
             fault=self._loop.fault(),
             clock_offset=d["clock_offset"][0],
@@ -465,13 +483,13 @@ class UR5eController:
         """Up to the last ``n`` ticks, oldest first.
 
         Returns:
-            ``controller_time``, ``host_time``, ``clock_offset``, ``seq``: (k,);
-            ``q``, ``qd``, ``target_q``, ``tcp_pose``, ``commanded_q``, ``commanded_qd``,
-            ``commanded_qdd``: (k, 6).
+            ``controller_time``, ``host_time``, ``clock_offset``, ``seq``, ``gripper`` (NaN
+            without a gripper register): (k,); ``q``, ``qd``, ``target_q``, ``tcp_pose``,
+            ``commanded_q``, ``commanded_qd``, ``commanded_qdd``: (k, 6).
         """
         d = self._loop.history(int(n))
         out: dict[str, FloatArray] = {}
-        for key in ("controller_time", "host_time", "clock_offset", "seq"):
+        for key in ("controller_time", "host_time", "clock_offset", "seq", "gripper"):
             out[key] = np.asarray(d.get(key, []), dtype=np.float64)
         for key in ("q", "qd", "target_q", "tcp_pose", "commanded_q", "commanded_qd"):
             out[key] = np.asarray(d.get(key, []), dtype=np.float64).reshape(-1, 6)

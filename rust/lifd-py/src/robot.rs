@@ -41,6 +41,8 @@ fn frame_of(name: &str) -> PyResult<TargetFrame> {
 /// program and starts the loop thread. Limits are per joint (rad, rad/s, rad/s^2, rad/s^3);
 /// the workspace box is in metres, base frame. `rt_priority` (1..=99) runs the loop thread
 /// under SCHED_FIFO; a refused priority raises RobotConnectionError naming CAP_SYS_NICE.
+/// `gripper_register` (0..=47) adds that output double register to the recipe and publishes
+/// it as the state's "gripper" (NaN without one).
 #[pyclass(name = "RobotLoop", module = "lifd._core", frozen)]
 pub struct PyRobotLoop {
     inner: RobotLoop,
@@ -54,7 +56,7 @@ impl PyRobotLoop {
         workspace_min, workspace_max, *, rtde_port = 30004, script_port = 30003,
         dashboard_port = 29999, command_timeout = 1.0, lookahead = 0.1, gain = 300.0,
         stop_deceleration = 4.0, register_base = 24, watchdog_hz = 10.0, connect_timeout = 3.0,
-        silence_hold = 1.5, silence_fault = 3.0, rt_priority = None
+        silence_hold = 1.5, silence_fault = 3.0, rt_priority = None, gripper_register = None
     ))]
     #[allow(clippy::too_many_arguments)]
     fn new(
@@ -81,6 +83,7 @@ impl PyRobotLoop {
         silence_hold: f64,
         silence_fault: f64,
         rt_priority: Option<i32>,
+        gripper_register: Option<u8>,
     ) -> PyResult<Self> {
         let cfg = LoopConfig {
             host,
@@ -112,6 +115,7 @@ impl PyRobotLoop {
             silence_hold,
             silence_fault,
             rt_priority,
+            gripper_register,
         };
         raise(cfg.validate())?;
         let now: f64 = py.import("time")?.call_method0("monotonic")?.extract()?;
@@ -241,6 +245,7 @@ fn record_dict(t: &TickRecord) -> HashMap<&'static str, Vec<f64>> {
         ("commanded_qd", t.command.qd.to_vec()),
         ("commanded_qdd", t.command.qdd.to_vec()),
         ("seq", vec![f64::from(t.seq)]),
+        ("gripper", vec![t.gripper]),
     ])
 }
 

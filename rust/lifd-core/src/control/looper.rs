@@ -82,6 +82,10 @@ pub struct LoopConfig {
     /// `SCHED_FIFO` priority (1..=99) of the loop thread, or `None` for normal scheduling
     /// ([`priority`]). A refused priority makes [`RobotLoop::connect`] fail.
     pub rt_priority: Option<i32>,
+    /// Output double register (0..=47) to read the gripper opening from each tick, published
+    /// as [`TickRecord::gripper`]; `None` reads none. The simulated `UR5e`'s task scene reports
+    /// the opening in [0, 1] on register 40; a real arm needs its gripper forwarded there.
+    pub gripper_register: Option<u8>,
 }
 
 impl LoopConfig {
@@ -106,6 +110,7 @@ impl LoopConfig {
             silence_hold: 1.5,
             silence_fault: 3.0,
             rt_priority: None,
+            gripper_register: None,
         }
     }
 
@@ -118,6 +123,16 @@ impl LoopConfig {
         self.workspace.validate()?;
         self.script.validate()?;
         priority::validate(self.rt_priority)?;
+        if let Some(r) = self.gripper_register {
+            let name = gripper_field(r);
+            if r > 47 || self.script.output_names().contains(&name) {
+                return Err(Error::InvalidArgument(format!(
+                    "gripper_register must be an output double register in 0..=47 that the \
+                     servo program does not write ({}), got {r}",
+                    self.script.output_names()[2]
+                )));
+            }
+        }
         let ranges: [(&str, f64, f64, f64); 5] = [
             ("frequency", self.frequency, 1.0, 500.0),
             ("lookahead", self.lookahead, 0.03, 0.2),
@@ -154,6 +169,11 @@ impl LoopConfig {
     }
 }
 
+/// The RTDE output field the gripper opening is read from.
+fn gripper_field(register: u8) -> String {
+    format!("output_double_register_{register}")
+}
+
 /// What one tick published.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TickRecord {
@@ -177,6 +197,8 @@ pub struct TickRecord {
     pub seq: i32,
     /// The loop's mode after the tick.
     pub mode: LoopMode,
+    /// Gripper opening read from [`LoopConfig::gripper_register`] (NaN without one).
+    pub gripper: f64,
 }
 
 /// Host monotonic seconds on the same clock as Python's `time.monotonic()`, anchored once.
@@ -295,7 +317,7 @@ impl RobotLoop {
             silence_fault: cfg.silence_fault,
         };
         let core = Core::new(core_cfg, &first, seq)?;
-        let record = thread::record(&first, &core, seq);
+        let record = thread::record(&first, &core, seq, io.gripper());
         let shared = Arc::new(Shared {
             commands: Mutex::new(Vec::with_capacity(COMMAND_CAPACITY)),
             state: Mutex::new(LoopState {

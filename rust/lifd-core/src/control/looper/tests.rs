@@ -348,3 +348,24 @@ fn shutdown_brakes_to_rest() {
     assert!(core.command().qd.iter().all(|v| v.abs() < 1e-9));
     assert_eq!(core.stop_registers(0.0).mode, MODE_STOP);
 }
+
+#[test]
+fn the_gripper_register_must_be_a_free_output_double() {
+    use super::LoopConfig;
+
+    let mut cfg = LoopConfig::new("127.0.0.1");
+    assert!(cfg.validate().is_ok());
+    for ok in [0, 40, 47] {
+        cfg.gripper_register = Some(ok);
+        assert!(cfg.validate().is_ok(), "register {ok}");
+    }
+    // 24 is the servo program's echo-time output (register base 24); 48 does not exist.
+    for bad in [24, 48] {
+        cfg.gripper_register = Some(bad);
+        let msg = cfg.validate().unwrap_err().to_string();
+        assert!(
+            msg.contains("gripper_register") && msg.contains(&bad.to_string()),
+            "{msg}"
+        );
+    }
+}

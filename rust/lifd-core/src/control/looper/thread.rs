@@ -32,6 +32,7 @@ pub(super) struct Io {
     script_state: usize,
     echo: usize,
     input: usize,
+    gripper: Option<usize>,
     values: Vec<Value>,
     inputs: Vec<Value>,
 }
@@ -48,6 +49,10 @@ impl Io {
             script_state: output.require(&state, FieldType::Int32)?,
             echo: output.require(&echo, FieldType::Int32)?,
             input,
+            gripper: match cfg.gripper_register {
+                Some(r) => Some(output.require(&super::gripper_field(r), FieldType::Double)?),
+                None => None,
+            },
             values: output.zero_values(),
             inputs: {
                 let mut v = vec![Value::Int32(0); 2];
@@ -93,6 +98,11 @@ impl Io {
             script_state: self.i32_at(self.script_state),
             echo_seq: self.i32_at(self.echo),
         }
+    }
+
+    /// The gripper opening of the newest package (NaN without a gripper register).
+    pub(super) fn gripper(&self) -> f64 {
+        self.gripper.map_or(f64::NAN, |i| self.f64_at(i))
     }
 
     fn tcp_offset(&self) -> [f64; 6] {
@@ -158,6 +168,7 @@ pub(super) fn start_session(
     }
     let mut names: Vec<String> = OUTPUTS.iter().map(|(n, _)| (*n).to_owned()).collect();
     names.extend(cfg.script.output_names());
+    names.extend(cfg.gripper_register.map(super::gripper_field));
     let output = session.setup_outputs(&names, cfg.frequency)?.clone();
     let input = session.setup_inputs(&cfg.script.input_names())?;
     let mut io = Io::new(&output, input, cfg)?;
@@ -208,7 +219,7 @@ pub(super) fn start_session(
 }
 
 /// The record published for `obs` after `core` handled it.
-pub(super) fn record(obs: &Observation, core: &Core, seq: i32) -> TickRecord {
+pub(super) fn record(obs: &Observation, core: &Core, seq: i32, gripper: f64) -> TickRecord {
     TickRecord {
         controller_time: obs.controller_time,
         host_time: obs.host_time,
@@ -220,6 +231,7 @@ pub(super) fn record(obs: &Observation, core: &Core, seq: i32) -> TickRecord {
         command: *core.command(),
         seq,
         mode: core.mode(),
+        gripper,
     }
 }
 
@@ -268,7 +280,7 @@ pub(super) fn run(
                 }
                 let r = st.core.on_package(&obs, skipped, &mut inbox, clock.now());
                 inbox.clear();
-                let rec = record(&obs, &st.core, r.seq);
+                let rec = record(&obs, &st.core, r.seq, io.gripper());
                 st.publish(&rec);
                 st.last_obs = obs;
                 deadline = st.core.deadline();
