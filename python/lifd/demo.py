@@ -20,16 +20,28 @@ again into the same folder (the training stages also resume mid-way from their c
 The model's config records the coding and the demonstrated gripper commands (its gripper output
 snaps to them), so `lifd eval`, `lifd deploy` and `LifdPolicy` act in environment units.
 
-What we measured at the default scale (OM, 60 demos, 2 quiet cores, December 2026): 15.7 min in
-all; the trained policy does not succeed closed-loop (0/10; random 1/10, expert 10/10). Ridge
-probes of the block's grasp position (x/y error, 60 episodes, episode-wise 5-fold) say why:
-the anchor view's LST carries it (2.3/4.0 cm against 4.2/7.8 cm for the mean), the teacher's
-S* now some (3.8/4.7 cm, with the key position code; none before), Imagine's samples none
-(5.3/9.3 cm): after 400 CPU steps the flow's samples still differ from their targets by about
-as much as targets differ between scenes, so the policy steers toward the dataset's mean
-direction. The FiLM-only ablation fits the same targets far better (held-out SCI 0.009 against
-the flow's 0.038). Unsnapped, a first gripper command of 0.52 (for 0.647) read back as
-"holding" and made it close at once (hence `policy.gripper_levels`).
+What we measured at the default scale (OM, 60 demos, scene ``plain``, 2 quiet cores, December
+2026): 16.6 min in all (data 1.4, training 10.5 of which Imagine 6.6, evaluation 4.7); the
+trained policy does not succeed closed-loop (0/10; hold 0/10, random 0/10, expert 10/10).
+Ridge probes of the block's grasp position (x/y error, held-out episodes, episode-wise 5-fold;
+the mean predictor errs 4.3/7.8 cm) follow the information down the pipeline:
+
+- scene ``plain`` (fixed lighting, no distractors) is what lets a 60-demo dataset carry it:
+  the anchor view's LST 1.3/1.8 cm (``full``: 2.3/3.8) and the teacher's S* 1.3/2.3 cm
+  (``full``: 3.8/5.1);
+- the flow loses most of it: after 400 steps at lr 1e-3 its field barely used the condition
+  (held-out RF loss at u = 0 with the right / a shuffled condition 1.55 / 1.57) and its
+  samples carried nothing (4.4/7.3 cm). Four (u, X_0) draws per target
+  (``imagine.flow_draws``), lr 3e-3 and 1000 steps make it use the condition (0.93 / 1.35)
+  and its samples carry the block 3.4/4.1 cm;
+- closed loop the policy still misses: on held-out seeds its TCP came no nearer the block than
+  1.8-8 cm and it closed the gripper at the wrong time; on seed 1000 (400 Imagine steps) x was
+  right to 1 mm while y, the policy camera's depth axis, was 6.4 cm off, so it descended
+  beside the block and never closed (the demos close after two still steps at the grasp
+  height, a state the policy never reached).
+
+Unsnapped, a first gripper command of 0.52 (for 0.647) read back as "holding" and made it
+close at once (hence `policy.gripper_levels`).
 """
 
 from __future__ import annotations
@@ -85,6 +97,8 @@ class DemoScale:
         max_steps: rollout step limit (UR5e; the expert's OM demos take 53-60 steps).
         occlusion: the occluded fraction of the policy image in the occlusion arm.
         view_every: training views every k-th demo step.
+        imagine_lr: peak learning rate of stage 3 (the other stages keep ``train.lr``): the
+            flow needs more optimisation than a few hundred CPU steps at 1e-3 give it.
         scene: the UR5e nuisance variation of demos and rollouts (`lifd.envs.suite`): ``plain``
             (fixed lighting, no distractors) or ``full``; MetaWorld runs always use ``full``.
     """
@@ -105,6 +119,7 @@ class DemoScale:
     max_steps: int
     occlusion: float
     view_every: int = 5
+    imagine_lr: float = 3e-3
     scene: str = "plain"
 
 
@@ -133,7 +148,7 @@ SCALES: dict[str, DemoScale] = {
         look_batch=1,
         look_views=2,
         teacher_steps=150,
-        imagine_steps=400,
+        imagine_steps=1000,
         policy_steps=2000,
         batch_size=16,
         window=8,
@@ -433,7 +448,7 @@ def phase_imagine(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
 
     kw = _train(s, cfg)
     run = train_imagine(
-        cfg,
+        replace(cfg, train=replace(cfg.train, lr=s.scale.imagine_lr)),
         s.out / "train-demos",
         s.out / "train" / "imagine",
         teacher_path=s.out / "train" / "teacher" / "teacher.safetensors",

@@ -80,3 +80,15 @@ def test_reset_starts_the_seeds_episode(rig):
 def test_a_task_scene_needs_dynamic_physics():
     with pytest.raises(ConfigError, match="dynamic"):
         TaskSimulator(ServerConfig().with_free_ports(), "OM")
+
+
+def test_a_plain_task_scene_has_no_distractors_and_a_bad_scene_is_named():
+    scene = TaskScene("OM", seed=3, image_size=(32, 32), scene="plain")
+    try:
+        for seed in (3, 4, 5):
+            scene.env.reset(seed=seed)
+            assert scene.env.variation.distractors == ()
+    finally:
+        scene.close()
+    with pytest.raises(ConfigError, match="scene must be one of"):
+        TaskScene("OM", image_size=(32, 32), scene="dusk")

@@ -59,6 +59,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="put the arm in a UR5e task world (OM, SA, HTR, LR) with a camera endpoint",
     )
     task.add_argument(
+        "--scene",
+        default="full",
+        help="the task world's variation: full (default) or plain (fixed lighting, no "
+        "distractors), as the policy was trained",
+    )
+    task.add_argument(
         "--camera-size",
         type=int,
         nargs="+",
@@ -214,7 +220,12 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--camera-size takes N or W H, got {size}")
         camera_port = 0 if args.free_ports else args.camera_port
         task_sim = TaskSimulator(
-            cfg, args.task, args.seed, (size[0], size[-1]), camera_port=camera_port
+            cfg,
+            args.task,
+            args.seed,
+            (size[0], size[-1]),
+            camera_port=camera_port,
+            scene=args.scene,
         )
         server = task_sim.server
     else:

@@ -100,14 +100,22 @@ class TaskScene:
         task: family name (any spelling `lifd.envs.ur5e.tasks.resolve_family` accepts).
         seed: reset seed of the first episode.
         image_size: (W, H) of the policy camera [px].
+        scene: ``"full"`` or ``"plain"`` (`lifd.envs.suite`): the variation a policy was
+            trained on.
 
     Raises:
-        ConfigError: an unknown family or a bad image size.
+        ConfigError: an unknown family or scene, or a bad image size.
     """
 
-    def __init__(self, task: str, seed: int = 0, image_size: tuple[int, int] = (112, 112)) -> None:
+    def __init__(
+        self,
+        task: str,
+        seed: int = 0,
+        image_size: tuple[int, int] = (112, 112),
+        scene: str = "full",
+    ) -> None:
+        from lifd.envs.suite import ur5e_scene_config
         from lifd.envs.ur5e.env import EnvConfig, UR5eTabletopEnv
-        from lifd.envs.ur5e.tasks import SceneConfig
 
         w, h = image_size
         if not (16 <= w <= 1024 and 16 <= h <= 1024):
@@ -115,8 +123,8 @@ class TaskScene:
         seed_value: object = seed
         if isinstance(seed_value, bool) or not isinstance(seed_value, int) or seed < 0:
             raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
-        scene = SceneConfig(image_size=(w, h), view_size=(w, h))
-        self.env = UR5eTabletopEnv(task, EnvConfig(rgb=False, scene=scene))
+        config = ur5e_scene_config(scene, (w, h), (w, h))
+        self.env = UR5eTabletopEnv(task, EnvConfig(rgb=False, scene=config))
         self.image_size = (w, h)
         self.task: str = self.env.family
         self.episode = 0
@@ -242,6 +250,7 @@ class TaskSimulator:
         seed: reset seed of the first episode.
         image_size: (W, H) of the policy camera [px].
         camera_port: the camera endpoint's TCP port (0: a free one).
+        scene: the task scene's variation, ``"full"`` or ``"plain"``.
 
     Raises:
         ConfigError: an unknown family, a bad size or ``ideal`` physics.
@@ -254,6 +263,7 @@ class TaskSimulator:
         seed: int = 0,
         image_size: tuple[int, int] = (112, 112),
         camera_port: int = 0,
+        scene: str = "full",
     ) -> None:
         from lifd.control.sim_controller import Controller
         from lifd.control.sim_server import SimServer
@@ -262,7 +272,7 @@ class TaskSimulator:
             raise ConfigError(
                 "a task scene needs --servoj dynamic (objects only move under real physics)"
             )
-        self.scene = TaskScene(task, seed, image_size)
+        self.scene = TaskScene(task, seed, image_size, scene)
         controller = Controller(config.controller, arm=self.scene.arm)
         self.scene.attach(controller)
         self.server = SimServer(config, controller=controller)

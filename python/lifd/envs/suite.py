@@ -36,6 +36,7 @@ from lifd.errors import ConfigError
 if TYPE_CHECKING:
     from lifd.envs.render import ViewFrames
     from lifd.envs.ur5e.env import UR5eTabletopEnv
+    from lifd.envs.ur5e.tasks import SceneConfig
 
 __all__ = [
     "Expert",
@@ -49,6 +50,7 @@ __all__ = [
     "register_suite",
     "suite_entry",
     "suite_names",
+    "ur5e_scene_config",
 ]
 
 Obs = Any
@@ -234,6 +236,24 @@ def get_suite(name: str) -> Suite:
     return load_suite(suite_entry(name))
 
 
+def ur5e_scene_config(
+    scene: str, resolution: tuple[int, int], view_resolution: tuple[int, int]
+) -> SceneConfig:
+    """The UR5e `lifd.envs.ur5e.tasks.SceneConfig` of a scene (``"full"``, ``"plain"``) at a size.
+
+    Raises:
+        ConfigError: another scene name.
+    """
+    from dataclasses import replace
+
+    from lifd.envs.ur5e.tasks import SceneConfig
+
+    if scene not in UR5eSuite.scenes:
+        raise ConfigError(f"scene must be one of {list(UR5eSuite.scenes)}, got {scene!r}")
+    full = SceneConfig(image_size=resolution, view_size=view_resolution)
+    return replace(full, distractors=(0, 0), vary_lighting=False) if scene == "plain" else full
+
+
 def check_scene(suite: Suite, scene: str) -> str:
     """``scene`` if ``suite`` has it; raises ConfigError naming the suite's scenes."""
     scenes = tuple(getattr(suite, "scenes", ("full",)))
@@ -302,14 +322,12 @@ class UR5eSuite:
         ``scene="plain"`` fixes the lighting (neutral) and draws no distractors.
         """
         from lifd.envs.ur5e.env import EnvConfig, UR5eTabletopEnv
-        from lifd.envs.ur5e.tasks import SceneConfig
 
         check_scene(self, scene)
         unknown = [v for v in views if v not in self.cameras]
         if unknown:
             raise ConfigError(f"unknown UR5e views {unknown}; the rig has {list(self.cameras)}")
-        plain = {"distractors": (0, 0), "vary_lighting": False} if scene == "plain" else {}
-        config = SceneConfig(image_size=resolution, view_size=view_resolution, **plain)
+        config = ur5e_scene_config(scene, resolution, view_resolution)
         return UR5eTabletopEnv(self.resolve_task(task), EnvConfig(rgb=True, scene=config))
 
     def reset(self, env: SuiteEnv, seed: int) -> tuple[Obs, Info]:
