@@ -240,7 +240,7 @@ def test_no_cfg_never_runs_the_unconditional_branch() -> None:
     model.imagine.fusion.drop = drop_spy  # type: ignore[method-assign]
     target = torch.randn_like(x.noise)
     model.imagine.loss(context.lst, context.readout, target)
-    assert calls == [2]
+    assert calls == [2 * model.imagine.config.imagine.flow_draws]  # one per (u, X_0) draw
 
 
 def test_no_slots_uses_the_global_readout_of_the_same_width() -> None:
