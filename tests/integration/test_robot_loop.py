@@ -165,7 +165,10 @@ def test_waypoints_on_time_within_limits(sim):
         # a waypoint in the past is ignored
         r.schedule_waypoint(q0, now - 1.0, frame="joint")
         sent = time.monotonic()
-        assert wait_for(lambda: time.monotonic() > targets[-1][1] + 0.5, timeout=10)
+        off = r.state().clock_offset
+        # Wait on the controller's clock: a loaded simulator's clock can fall behind the host's.
+        last_due = targets[-1][1] - off
+        assert wait_for(lambda: r.state().controller_time > last_due + 0.5, timeout=30)
         h = r.history()
         st = r.stats()
         assert r.fault is None, r.fault
