@@ -186,7 +186,8 @@ class LifdModel(nn.Module):
             slot attention (B, K, M), both None under ``no_slots``).
         """
         focus = self.readout(scene, generator=generator)
-        return self.head(focus.features, proprio, language), focus
+        out = self.head(focus.features, proprio, language)
+        return self.head.actions(out, self.action_mean, self.action_std), focus
 
     # ------------------------------------------------------------------------------------------
     # Normalisation of actions and proprioception

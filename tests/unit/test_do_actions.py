@@ -93,7 +93,7 @@ def test_the_agent_acts_in_environment_units_through_the_checkpoint_coding(tmp_p
     coded = LifdModel.load(LifdModel(apply_overrides(preset("tiny"), sets)).save(tmp_path / "m"))
     assert coded.config.policy.action_coding == "tcp_relative"  # the coding travels with it
     assert coded.config.policy.gripper_levels == (0.0, 0.647)
-    plain = LifdModel(preset("tiny"))
+    plain = LifdModel(apply_overrides(preset("tiny"), sets[1:]))  # absolute coding
     plain.load_state_dict(coded.state_dict())  # same weights, network output as it is
     rng = np.random.default_rng(0)
     obs = {
@@ -108,5 +108,6 @@ def test_the_agent_acts_in_environment_units_through_the_checkpoint_coding(tmp_p
     raw, action = act(plain), act(coded)
     np.testing.assert_allclose(action[:3], raw[:3] + obs["proprio"][6:9], atol=1e-5)
     np.testing.assert_allclose(action[3:6], raw[3:6], atol=1e-6)
-    nearest = min((0.0, 0.647), key=lambda g: abs(g - float(raw[6])))
-    assert float(action[6]) == pytest.approx(nearest)
+    # The gripper is the best-scored level, the same under both codings.
+    assert float(raw[6]) in (pytest.approx(0.0, abs=1e-6), pytest.approx(0.647, abs=1e-6))
+    assert float(action[6]) == pytest.approx(float(raw[6]), abs=1e-6)

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from lifd.config import preset
-from lifd.do.policy import PolicyHead, make_policy_head, policy_loss
+from lifd.do.policy import PolicyHead, gripper_classes, make_policy_head, policy_loss
 from lifd.errors import InvalidDtypeError, InvalidInputError, ShapeError
 
 CFG = preset("tiny")
@@ -131,7 +131,7 @@ def test_valid_mask_drops_padded_steps_and_their_pairs():
 
 def test_loss_rejects_bad_inputs():
     pred = torch.randn(2, 3, A)
-    with pytest.raises(ShapeError, match=r"\(B, T, A\)"):
+    with pytest.raises(ShapeError, match=r"\(B, T, H\)"):
         policy_loss(pred[0], pred[0], lambda_tv=0.0)
     with pytest.raises(ShapeError, match="empty"):
         policy_loss(pred[:, :0], pred[:, :0], lambda_tv=0.0)
@@ -145,3 +145,80 @@ def test_loss_rejects_bad_inputs():
         policy_loss(pred, pred, lambda_tv=-0.1)
     with pytest.raises(InvalidInputError, match="lambda_tv"):
         policy_loss(pred, pred, lambda_tv=float("nan"))
+
+
+LEVELS = (0.0, 0.647, 0.765)
+
+
+def level_head():
+    from dataclasses import replace
+
+    return PolicyHead(replace(CFG.policy, gripper_levels=LEVELS), F)
+
+
+def test_level_head_scores_each_gripper_level_and_acts_with_the_best():
+    head = level_head()
+    out = head(*inputs(2, 5))
+    assert out.shape == (2, 5, A - 1 + len(LEVELS))
+    mean, std = torch.linspace(-1, 1, A), torch.linspace(0.5, 2.0, A)
+    actions = head.actions(out, mean, std)
+    assert actions.shape == (2, 5, A)
+    torch.testing.assert_close(actions[..., :-1], out[..., : A - 1])
+    # Denormalised, the gripper component is exactly the best-scored level.
+    best = torch.tensor(LEVELS)[out[..., A - 1 :].argmax(-1)]
+    torch.testing.assert_close(actions[..., -1] * std[-1] + mean[-1], best)
+    # Without levels the raw output is the action.
+    plain = make_policy_head(CFG)
+    raw = plain(*inputs(3))
+    assert plain.actions(raw, mean, std) is raw
+
+
+def test_gripper_classes_pick_the_nearest_level():
+    acts = torch.zeros(2, 3, A)
+    acts[..., -1] = torch.tensor([[0.0, 0.6, 0.7], [0.8, 0.3, 0.33]])
+    got = gripper_classes(acts, torch.tensor(LEVELS))
+    assert got.tolist() == [[0, 1, 1], [2, 0, 1]]
+
+
+def test_loss_with_levels_is_l1_on_the_continuous_part_plus_cross_entropy():
+    g = torch.Generator().manual_seed(3)
+    k = len(LEVELS)
+    pred = torch.randn(2, 4, A - 1 + k, generator=g)
+    target = torch.randn(2, 4, A, generator=g)
+    classes = torch.tensor([[0, 1, 2, 1], [2, 2, 0, 1]])
+    loss = policy_loss(pred, target, lambda_tv=0.5, gripper=classes)
+    cont = pred[..., : A - 1]
+    l1 = (cont - target[..., : A - 1]).abs().sum(-1).mean()
+    tv = (cont[:, 1:] - cont[:, :-1]).square().sum(-1).mean()
+    ce = torch.nn.functional.cross_entropy(pred[..., A - 1 :].reshape(-1, k), classes.reshape(-1))
+    torch.testing.assert_close(loss.l1, l1)
+    torch.testing.assert_close(loss.smoothness, tv)
+    torch.testing.assert_close(loss.gripper, ce)
+    torch.testing.assert_close(loss.total, l1 + ce + 0.5 * tv)
+    # A confident right score costs nearly nothing; a confident wrong one a lot.
+    sure = pred.clone()
+    sure[..., A - 1 :] = -20.0
+    sure[..., A - 1 :].scatter_(-1, classes.unsqueeze(-1), 20.0)
+    assert policy_loss(sure, target, lambda_tv=0.0, gripper=classes).gripper.item() < 1e-6
+    wrong = policy_loss(sure, target, lambda_tv=0.0, gripper=(classes + 1) % k).gripper.item()
+    assert wrong > 30.0
+    # The gripper term follows the valid mask like the L1 term.
+    valid = torch.tensor([[True, True, False, False], [True, False, False, False]])
+    masked = policy_loss(pred, target, lambda_tv=0.0, valid=valid, gripper=classes)
+    steps = torch.nn.functional.cross_entropy(
+        pred[..., A - 1 :].reshape(-1, k), classes.reshape(-1), reduction="none"
+    ).view(2, 4)
+    torch.testing.assert_close(masked.gripper, steps[valid].mean())
+
+
+def test_loss_with_levels_rejects_bad_indices():
+    pred = torch.randn(2, 3, A - 1 + len(LEVELS))
+    target = torch.randn(2, 3, A)
+    with pytest.raises(InvalidInputError, match="gripper indices"):
+        policy_loss(pred, target, lambda_tv=0.0, gripper=torch.full((2, 3), 3))
+    with pytest.raises(InvalidDtypeError, match="int64"):
+        policy_loss(pred, target, lambda_tv=0.0, gripper=torch.zeros(2, 3))
+    with pytest.raises(ShapeError, match="gripper"):
+        policy_loss(pred, target, lambda_tv=0.0, gripper=torch.zeros(2, 2, dtype=torch.int64))
+    with pytest.raises(ShapeError, match="target"):
+        policy_loss(pred, target, lambda_tv=0.0)  # scores but no level indices

@@ -43,7 +43,7 @@ def test_one_step_reaches_every_trained_part_and_not_the_ema(cfg, store, cache):
     assert batch.subset_b[0] == 0
     assert batch.target_views.shape[0] == int(batch.target_mask.sum()) > 0
     loss, scalars = JointObjective(parts, cfg.policy.lambda_tv)(batch, torch.Generator())
-    assert set(scalars) == {"distill", "rf", "l1", "smooth"}
+    assert set(scalars) == {"distill", "rf", "l1", "smooth", "gripper"}
     torch.autograd.backward(loss)
 
     def reached(module):

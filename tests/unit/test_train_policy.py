@@ -49,6 +49,45 @@ def test_objective_trains_readout_and_head_on_normalised_actions(cfg):
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in parts.readout.parameters())
 
 
+def test_objective_scores_gripper_levels_against_the_demonstrated_one(cfg):
+    from dataclasses import replace
+
+    from lifd.train.windows import WindowBatch
+
+    levels = (0.0, 0.647)
+    cfg = replace(cfg, policy=replace(cfg.policy, gripper_levels=levels))
+    parts = fresh_policy(cfg, _norm(cfg))
+    b, t, m, d = 2, 3, cfg.teacher.num_queries, cfg.d
+    zeros = torch.zeros(b, t, dtype=torch.bool)
+    action = torch.full((b, t, cfg.policy.action_dim), 2.0)
+    action[..., -1] = torch.tensor([[0.0, 0.6, 0.7], [0.1, 0.0, 0.65]])  # levels 0 1 1 / 0 0 1
+    batch = WindowBatch(
+        lst=torch.zeros(b, t, cfg.num_tokens, d),
+        proprio=torch.randn(b, t, cfg.policy.proprio_dim),
+        action=action,
+        language=torch.randn(b, t, cfg.policy.language_dim),
+        valid=~zeros,
+        episode_start=zeros,
+        episode=torch.zeros(b, dtype=torch.long),
+        start=torch.zeros(b, dtype=torch.long),
+        view_row=torch.full((b, t), -1),
+        scene=torch.randn(b, t, m, d),
+    )
+    loss, scalars = PolicyObjective(parts, lambda_tv=0.0)(batch, torch.Generator())
+    out = parts.predict(batch.scene, batch.proprio, batch.language, torch.Generator())
+    a = cfg.policy.action_dim
+    assert out.shape == (b, t, a - 1 + len(levels))
+    classes = torch.tensor([[0, 1, 1], [0, 0, 1]])
+    ce = torch.nn.functional.cross_entropy(out[..., a - 1 :].reshape(-1, 2), classes.reshape(-1))
+    assert torch.isclose(scalars["gripper"].detach(), ce.detach(), rtol=0.2)
+    torch.autograd.backward(loss)
+    assert parts.head.mlp[-1].weight.grad[a - 1 :].abs().sum() > 0  # the level scores learn
+    acts = parts.actions(out)
+    assert acts.shape == (b, t, a)
+    raw_grip = parts.normalizer.unaction(acts)[..., -1]
+    assert all(min(abs(g - lv) for lv in levels) < 1e-5 for g in raw_grip.flatten().tolist())
+
+
 def test_run_lowers_validation_l1_exports_a_model_and_resumes(tmp_path, cfg, store, cache):
     kw = run_kwargs(cache, steps=30, batch_size=4, checkpoint_every=10)
     run = train_policy(cfg, store, tmp_path / "a", **kw)

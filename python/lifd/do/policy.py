@@ -17,6 +17,16 @@ Our readings, where the paper leaves room:
 - Windows from :class:`lifd.data.dataset.WindowDataset` carry a ``valid`` (B, T) mask; padded
   steps are left out of the first mean, and a pair counts in the second only when both of its
   steps are valid.
+- A discrete gripper (``policy.gripper_levels`` not empty: the demos command a few openings
+  only) is a choice, not a quantity: the head scores each level (K logits in place of the last
+  action component), the gripper term of the loss is the cross-entropy to the demonstrated
+  level, and the action takes the best-scored level. Eq. 8's L1 stays on the continuous
+  components; the smoothness term covers them only. Why: L1 regression fits the median of the
+  demonstrated commands near a state, and a grasp is one "close" step after a run of "open"
+  steps that differ from it by a centimetre of height, so the median never flips. Measured on
+  OM with the true object poses as the policy's input (60 demos, December 2026): the L1 head's
+  gripper output at the demos' own grasp steps stayed at 0.6 (open is 0.647) and 0/20 episodes
+  succeeded; with the cross-entropy head, 13/20 did.
 """
 
 from __future__ import annotations
@@ -24,19 +34,24 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
 from lifd.config import LifdConfig, PolicyConfig
 from lifd.errors import InvalidDtypeError, InvalidInputError, ShapeError
 
-__all__ = ["PolicyHead", "PolicyLoss", "make_policy_head", "policy_loss"]
+__all__ = ["PolicyHead", "PolicyLoss", "gripper_classes", "make_policy_head", "policy_loss"]
 
 
 class PolicyHead(nn.Module):
     """``pi_psi``: an MLP from ``[vec(Z_t); P_t; e_L]`` to an action (eq. 7).
 
+    The output (``forward``) is the head's raw output, H = A wide, or A - 1 + K with K gripper
+    levels (the continuous components, then one score per level); :meth:`actions` turns it into
+    (normalised) actions.
+
     Args:
-        config: hidden sizes and the proprioception, language and action widths.
+        config: hidden sizes, the proprioception, language and action widths, gripper levels.
         feature_dim: F, the width of the Focus features (``K_s * d``).
     """
 
@@ -47,12 +62,18 @@ class PolicyHead(nn.Module):
         self.config = config
         self.feature_dim = feature_dim
         self.input_dim = feature_dim + config.proprio_dim + config.language_dim
+        self.num_levels = len(config.gripper_levels)
+        self.output_dim = config.action_dim + max(self.num_levels - 1, 0)
+        self.levels: Tensor
+        self.register_buffer(
+            "levels", torch.tensor(config.gripper_levels, dtype=torch.float32), persistent=False
+        )
         layers: list[nn.Module] = []
         width = self.input_dim
         for hidden in config.hidden_sizes:
             layers += [nn.Linear(width, hidden), nn.GELU()]
             width = hidden
-        layers.append(nn.Linear(width, config.action_dim))
+        layers.append(nn.Linear(width, self.output_dim))
         self.mlp = nn.Sequential(*layers)
 
     def forward(self, features: Tensor, proprio: Tensor, language: Tensor) -> Tensor:
@@ -67,7 +88,8 @@ class PolicyHead(nn.Module):
             language: (..., L) instruction embedding ``e_L``.
 
         Returns:
-            (..., A) predicted actions ``Â_t``.
+            (..., H) the raw output: predicted actions ``Â_t`` (H = A) or, with gripper
+            levels, the continuous components and the K level scores (H = A - 1 + K).
 
         Raises:
             ShapeError: a last dimension differs from the configured width, or the leading
@@ -88,6 +110,25 @@ class PolicyHead(nn.Module):
         out: Tensor = self.mlp(torch.cat((features, proprio, language), dim=-1))
         return out
 
+    def actions(self, out: Tensor, action_mean: Tensor, action_std: Tensor) -> Tensor:
+        """Normalised actions from the raw output: the best-scored gripper level, normalised.
+
+        Args:
+            out: (..., H) from :meth:`forward`.
+            action_mean: (A,) mean of the action normalisation.
+            action_std: (A,) its standard deviation (the level is put in these units, so
+                denormalising gives the level exactly).
+
+        Returns:
+            (..., A) normalised actions (``out`` itself without gripper levels).
+        """
+        if self.num_levels == 0:
+            return out
+        a = self.config.action_dim
+        best = self.levels.to(out.device, out.dtype)[out[..., a - 1 :].argmax(dim=-1)]
+        grip = (best - action_mean[-1].to(out.dtype)) / action_std[-1].to(out.dtype)
+        return torch.cat((out[..., : a - 1], grip.unsqueeze(-1)), dim=-1)
+
 
 def make_policy_head(config: LifdConfig) -> PolicyHead:
     """The policy head for a whole config: ``feature_dim = focus.num_slots * d``.
@@ -99,17 +140,34 @@ def make_policy_head(config: LifdConfig) -> PolicyHead:
 
 @dataclass(frozen=True)
 class PolicyLoss:
-    """Eq. 8 and its two terms, each a () tensor.
+    """Eq. 8 and its terms, each a () tensor.
 
     Attributes:
-        total: ``l1 + lambda_tv * smoothness``.
-        l1: ``E_t ||Â_t - A*_t||_1``.
-        smoothness: ``E_t ||Â_t - Â_{t-1}||_2^2`` (unweighted).
+        total: ``l1 + gripper + lambda_tv * smoothness``.
+        l1: ``E_t ||Â_t - A*_t||_1`` (over the continuous components with gripper levels).
+        smoothness: ``E_t ||Â_t - Â_{t-1}||_2^2`` (unweighted; the same components).
+        gripper: mean cross-entropy of the level scores to the demonstrated levels (0 without
+            levels).
     """
 
     total: Tensor
     l1: Tensor
     smoothness: Tensor
+    gripper: Tensor
+
+
+def gripper_classes(actions: Tensor, levels: Tensor) -> Tensor:
+    """The index of the level nearest each action's gripper command.
+
+    Args:
+        actions: (..., A) actions in environment units (not normalised).
+        levels: (K,) the gripper levels.
+
+    Returns:
+        (...) int64 level indices.
+    """
+    grip = actions[..., -1:].to(levels.dtype)
+    return (grip - levels.to(actions.device)).abs().argmin(dim=-1)
 
 
 def policy_loss(
@@ -118,37 +176,54 @@ def policy_loss(
     *,
     lambda_tv: float,
     valid: Tensor | None = None,
+    gripper: Tensor | None = None,
 ) -> PolicyLoss:
-    """Eq. 8: ``E_t ||Â_t - A*_t||_1 + lambda_tv E_t ||Â_t - Â_{t-1}||_2^2``.
+    """Eq. 8: ``E_t ||Â_t - A*_t||_1 + lambda_tv E_t ||Â_t - Â_{t-1}||_2^2`` (+ gripper term).
 
     Args:
-        predicted: (B, T, A) predicted actions over windows of T consecutive steps.
-        target: (B, T, A) demonstrated actions ``A*_t``.
+        predicted: (B, T, H) the head's raw output over windows of T consecutive steps: H = A
+            predicted actions, or with ``gripper`` the A - 1 continuous components and K level
+            scores.
+        target: (B, T, A) demonstrated actions ``A*_t`` (its gripper component is unused when
+            ``gripper`` is given).
         lambda_tv: ``lambda_tv >= 0`` (``policy.lambda_tv``); 0 gives the L1 term alone.
         valid: optional (B, T) bool mask, false on padded steps.
+        gripper: optional (B, T) int64 demonstrated level indices (:func:`gripper_classes`).
 
     Returns:
-        The total and both terms. A term with nothing to average (no valid step, or no valid
+        The total and its terms. A term with nothing to average (no valid step, or no valid
         consecutive pair) is 0.
 
     Raises:
-        ShapeError: ``predicted`` is not (B, T, A), ``target`` has another shape, or ``valid``
-            is not (B, T).
-        InvalidDtypeError: ``valid`` is not bool.
-        InvalidInputError: ``lambda_tv`` is negative.
+        ShapeError: ``predicted`` is not (B, T, H), ``target`` is not (B, T, A) with H = A (or
+            H > A - 1 with ``gripper``), or ``valid`` / ``gripper`` is not (B, T).
+        InvalidDtypeError: ``valid`` is not bool, or ``gripper`` not int64.
+        InvalidInputError: ``lambda_tv`` is negative, or a level index is out of range.
     """
     if predicted.ndim != 3 or 0 in predicted.shape:
         raise ShapeError(
-            f"predicted must be (B, T, A) with no empty axis, got {tuple(predicted.shape)}"
+            f"predicted must be (B, T, H) with no empty axis, got {tuple(predicted.shape)}"
         )
-    if target.shape != predicted.shape:
+    b, t, h = predicted.shape
+    a = target.shape[-1] if target.ndim == 3 else -1
+    if target.shape[:2] != (b, t) or target.ndim != 3 or (gripper is None and a != h):
         raise ShapeError(
-            f"target must have the shape of predicted {tuple(predicted.shape)}, "
-            f"got {tuple(target.shape)}"
+            f"target must be (B, T, A) = ({b}, {t}, {h}) like predicted, got {tuple(target.shape)}"
         )
+    if gripper is not None:
+        if gripper.shape != (b, t):
+            raise ShapeError(f"gripper must be (B, T) = ({b}, {t}), got {tuple(gripper.shape)}")
+        if gripper.dtype != torch.int64:
+            raise InvalidDtypeError(f"gripper must hold int64 level indices, got {gripper.dtype}")
+        if h < a:
+            raise ShapeError(
+                f"predicted must hold A - 1 = {a - 1} components and at least one level score, "
+                f"got {h} values"
+            )
+        if bool(((gripper < 0) | (gripper >= h - a + 1)).any()):
+            raise InvalidInputError(f"gripper indices must be in [0, {h - a + 1})")
     if not lambda_tv >= 0:
         raise InvalidInputError(f"lambda_tv must be >= 0, got {lambda_tv}")
-    b, t, _ = predicted.shape
     if valid is None:
         mask = torch.ones(b, t, dtype=torch.bool, device=predicted.device)
     elif valid.shape != (b, t):
@@ -158,11 +233,22 @@ def policy_loss(
     else:
         mask = valid.to(predicted.device)
 
-    step_l1 = (predicted - target).abs().sum(dim=-1)  # (B, T): ||Â_t - A*_t||_1
+    if gripper is None:
+        cont, cont_target = predicted, target
+        grip = predicted.new_zeros(())
+    else:
+        cont, cont_target = predicted[..., : a - 1], target[..., : a - 1]
+        step_ce = F.cross_entropy(
+            predicted[..., a - 1 :].flatten(0, 1), gripper.flatten(), reduction="none"
+        )
+        grip = _masked_mean(step_ce.view(b, t), mask)
+    step_l1 = (cont - cont_target).abs().sum(dim=-1)  # (B, T): ||Â_t - A*_t||_1
     l1 = _masked_mean(step_l1, mask)
-    step_tv = (predicted[:, 1:] - predicted[:, :-1]).square().sum(dim=-1)  # (B, T-1)
+    step_tv = (cont[:, 1:] - cont[:, :-1]).square().sum(dim=-1)  # (B, T-1)
     smoothness = _masked_mean(step_tv, mask[:, 1:] & mask[:, :-1])
-    return PolicyLoss(total=l1 + lambda_tv * smoothness, l1=l1, smoothness=smoothness)
+    return PolicyLoss(
+        total=l1 + grip + lambda_tv * smoothness, l1=l1, smoothness=smoothness, gripper=grip
+    )
 
 
 def _masked_mean(values: Tensor, mask: Tensor) -> Tensor:

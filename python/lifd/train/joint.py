@@ -150,10 +150,20 @@ class JointObjective(nn.Module):
         rf = rf / max(count, 1)
         pred = policy.predict(torch.stack(scenes, dim=1), win.proprio, win.language, generator)
         act = policy_loss(
-            pred, policy.normalizer.action(win.action), lambda_tv=self.lambda_tv, valid=win.valid
+            pred,
+            policy.normalizer.action(win.action),
+            lambda_tv=self.lambda_tv,
+            valid=win.valid,
+            gripper=policy.gripper(win.action),
         )
         total = distill + rf + act.total
-        return total, {"distill": distill, "rf": rf, "l1": act.l1, "smooth": act.smoothness}
+        return total, {
+            "distill": distill,
+            "rf": rf,
+            "l1": act.l1,
+            "smooth": act.smoothness,
+            "gripper": act.gripper,
+        }
 
 
 def _one_step_scene(imagine: Imagine, ctx: ImagineContext, generator: torch.Generator) -> Tensor:

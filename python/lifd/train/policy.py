@@ -35,7 +35,7 @@ from torch import Tensor, nn
 
 from lifd.config import LifdConfig
 from lifd.config import save as save_config
-from lifd.do.policy import PolicyHead, make_policy_head, policy_loss
+from lifd.do.policy import PolicyHead, gripper_classes, make_policy_head, policy_loss
 from lifd.focus.slots import SceneReadout, make_readout
 from lifd.train.cache import build_scenes, module_fingerprint
 from lifd.train.checkpoint import save_tensors_atomic
@@ -111,13 +111,22 @@ class PolicyParts(nn.Module):
             generator: slot-init noise in training mode.
 
         Returns:
-            (B, T, A) normalised predicted actions.
+            (B, T, H) the head's raw output (normalised actions, H = A; with gripper levels the
+            continuous components and the level scores: :meth:`actions`).
         """
         b, t = scene.shape[:2]
         focus = self.readout(scene.flatten(0, 1), generator=generator)
         features = focus.features.reshape(b, t, -1)
         out: Tensor = self.head(features, self.normalizer.proprio(proprio), language)
         return out
+
+    def actions(self, out: Tensor) -> Tensor:
+        """(..., H) raw head output -> (..., A) normalised actions (the best-scored level)."""
+        return self.head.actions(out, self.action_mean, self.action_std)
+
+    def gripper(self, action: Tensor) -> Tensor | None:
+        """(B, T) level indices of raw demo actions (B, T, A); None without gripper levels."""
+        return gripper_classes(action, self.head.levels) if self.head.num_levels else None
 
 
 def fresh_policy(config: LifdConfig, norm: Normalizer) -> PolicyParts:
@@ -141,8 +150,14 @@ class PolicyObjective(nn.Module):
         assert batch.scene is not None
         pred = self.parts.predict(batch.scene, batch.proprio, batch.language, generator)
         target = self.parts.normalizer.action(batch.action)
-        loss = policy_loss(pred, target, lambda_tv=self.lambda_tv, valid=batch.valid)
-        return loss.total, {"l1": loss.l1, "smooth": loss.smoothness}
+        loss = policy_loss(
+            pred,
+            target,
+            lambda_tv=self.lambda_tv,
+            valid=batch.valid,
+            gripper=self.parts.gripper(batch.action),
+        )
+        return loss.total, {"l1": loss.l1, "smooth": loss.smoothness, "gripper": loss.gripper}
 
 
 @torch.no_grad()
@@ -160,7 +175,7 @@ def evaluate_policy(
     device = parts.action_mean.device
     batch = data.episodes_whole(episodes).to(device)
     assert batch.scene is not None
-    pred = parts.predict(batch.scene, batch.proprio, batch.language)
+    pred = parts.actions(parts.predict(batch.scene, batch.proprio, batch.language))
     parts.train(was)
     raw = policy_loss(
         parts.normalizer.unaction(pred), batch.action, lambda_tv=0.0, valid=batch.valid

@@ -9,9 +9,17 @@ the arm follows smooth ramps:
 
 - ``goto``: rise to the transit height (16 cm above the table) if lower, travel there while
   turning the jaws to the wanted yaw, then descend, fast to 6 cm above the goal and slowly after;
-- ``pick``: open, ``goto`` the grasp point, settle, close, lift, and check that both pads hold
-  the object (else open and try again, up to ``max_retries`` times);
-- ``place``: ``goto`` the release point, settle, open, wait, rise.
+- ``pick``: open, ``goto`` the grasp point, close until both pads touch the object, lift, and
+  check that both pads hold it (else open and try again, up to ``max_retries`` times);
+- ``place``: ``goto`` the release point, open until the jaws stand apart, rise.
+
+No primitive waits in place around the gripper: a policy that learns from these demos sees one
+observation per step, and a wait repeats one observation with different next actions (stay,
+then close; stay, then lift), an ambiguity a per-step policy resolves toward the majority,
+i.e. by not moving on. Measured on OM with a policy cloned from 60 demos and given the true
+object poses (December 2026, 10 training and 10 held-out seeds): 8/20 successes with the old
+settling waits (two steps before closing, five while closing, one after the lift), 13/20
+without. The family plans keep their two-step waits between sub-tasks (off the OM path).
 
 The family plans are reactive: before each sub-task they look at the task's progress
 (`lifd.envs.ur5e.tasks.TaskWorld.status`) and the object poses, so a failed placement is
@@ -237,9 +245,22 @@ class ScriptedExpert:
         up = np.array([self._pos[0], self._pos[1], z])
         yield from self._line(up, self._yaw, self.approach_speed)
 
-    def _grip(self, width: float, steps: int) -> Iterator[Action]:
+    def _grip(self, width: float, steps: int, done: Callable[[], bool]) -> Iterator[Action]:
+        """Command the jaw ``width`` until ``done()`` holds, at most ``steps`` steps.
+
+        ``done`` is checked before each step, so no two steps of one observation differ.
+        """
         self._width = width
-        yield from self._wait(steps)
+        for _ in range(steps):
+            if done():
+                return
+            yield self._action()
+
+    def _opened(self, width: float) -> Callable[[], bool]:
+        """Whether the jaws stand at least ``width`` apart (within 2 mm)."""
+        world = self.env.world
+        adr = world.handles.finger_qpos_adr
+        return lambda: float(world.data.qpos[adr].sum()) >= width - 0.002
 
     def _pick(
         self,
@@ -257,21 +278,18 @@ class ScriptedExpert:
             pos, yaw = self._base(body)
             self._width = open_width
             yield from self._goto(pos[:2], grasp_z, float(yaw_of(yaw)))
-            yield from self._wait(2)
-            yield from self._grip(0.0, 5)
+            yield from self._grip(0.0, 5, lambda: world.held(body))
             yield from self._rise(lift_z)
-            yield from self._wait(1)
             lifted = self._base(body)[0][2] > pos[2] + 0.5 * (lift_z - grasp_z)
             if world.held(body) and lifted:
                 self._picked = True
                 return
-            yield from self._grip(open_width, 3)
+            yield from self._grip(open_width, 3, self._opened(open_width))
 
     def _place(self, xy: XY, z: float, yaw: float, release_width: float) -> Iterator[Action]:
         self.phase = "place"
         yield from self._goto(xy, z, yaw)
-        yield from self._wait(2)
-        yield from self._grip(release_width, 4)
+        yield from self._grip(release_width, 4, self._opened(release_width))
         yield from self._rise(max(TRANSIT_Z - 0.04, self._pos[2]))
 
     # -- family plans --------------------------------------------------------------------------
