@@ -464,7 +464,7 @@ def phase_policy(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
 
     kw = _train(s, cfg)
     run = train_policy(
-        cfg,
+        _with_gripper_levels(s, cfg),
         s.out / "train-demos",
         s.out / "train" / "policy",
         teacher_path=s.out / "train" / "teacher" / "teacher.safetensors",
@@ -476,19 +476,29 @@ def phase_policy(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
     return {"before": run.before, "after": run.after, "samples_per_s": run.samples_per_s}
 
 
+def _with_gripper_levels(s: DemoSettings, cfg: LifdConfig) -> LifdConfig:
+    """``cfg`` with the training demos' gripper commands as ``policy.gripper_levels``.
+
+    The policy stage trains a head that scores these levels (`lifd.do.policy`), and the model
+    keeps them so its gripper output is one of them.
+    """
+    from lifd.data.store import EpisodeStore
+    from lifd.do.actions import gripper_levels
+
+    with EpisodeStore.open(s.out / "train-demos") as store:
+        actions = np.concatenate([store.read(i, "action") for i in range(len(store))])
+    return replace(cfg, policy=replace(cfg.policy, gripper_levels=gripper_levels(actions)))
+
+
 def phase_model(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
     """Assemble the stages' weights into one model folder ``out/model``."""
     from safetensors.torch import load_file
 
-    from lifd.data.store import EpisodeStore
-    from lifd.do.actions import gripper_levels
     from lifd.model import LifdModel
     from lifd.train.parts import load_module
 
-    with EpisodeStore.open(s.out / "train-demos") as store:
-        actions = np.concatenate([store.read(i, "action") for i in range(len(store))])
-    levels = gripper_levels(actions)
-    cfg = replace(cfg, policy=replace(cfg.policy, gripper_levels=levels))
+    cfg = _with_gripper_levels(s, cfg)
+    levels = cfg.policy.gripper_levels
     root = s.out / "train"
     model = LifdModel(cfg)
     load_module(model.encoder, root / "look" / "encoder.safetensors", "encoder")

@@ -32,7 +32,8 @@ and holds it; LR carries the green block onto the red one, aligned with it.
 Measured with `evaluate_expert` over reset seeds 0-49 (default scene config, 10 Hz): OM 50/50
 (56 steps on average), SA 50/50 (293 steps), HTR 50/50 (106 steps), LR 50/50 (63 steps).
 Re-measured after the gripper action became a [0, 1] opening, seeds 0-9: 10/10 on every family
-(55, 294, 105 and 61 steps on average).
+(55, 294, 105 and 61 steps on average). Without the settling waits (December 2026): OM 50/50
+(49 steps), SA 25/25 over seeds 0-24 (257), HTR 50/50 (89), LR 50/50 (54).
 
 Example::
 
