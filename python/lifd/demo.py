@@ -42,6 +42,26 @@ the mean predictor errs 4.3/7.8 cm) follow the information down the pipeline:
 
 Unsnapped, a first gripper command of 0.52 (for 0.647) read back as "holding" and made it
 close at once (hence `policy.gripper_levels`).
+
+December 24, on a 2-core AMD EPYC (about five times the earlier machine's speed on this job):
+3.7 min in all (data 0.2, training 2.3 of which Imagine 1.5, evaluation 1.1); lifd 0/10,
+occluded 0/10, hold 0/10, random 1/10 (it knocked the block out of the bowl), expert 10/10.
+What changed and what we measured:
+
+- behaviour cloning itself was the first wall: a policy cloned from the same 60 demos but given
+  the true block, bowl and spot poses instead of an image succeeded on 0/20 episodes. The
+  experts' settling waits repeated one observation with different next actions, and an L1
+  gripper output near the grasp stayed at the median "open" (0.6 at the demos' own grasp steps).
+  The experts now close on arrival and lift once held (`lifd.envs.ur5e.experts`), and the head
+  scores the gripper levels with cross-entropy (`lifd.do.policy`): 13/20 for that privileged
+  policy;
+- the trained policy now closes at the grasp height, but 2-16 cm beside the block: it travels
+  toward the demos' mean grasp point and stops short. Probes at step 10 (x/y cm; mean predictor
+  4.3/7.7): LST 1.1/1.5, Ŝ 2.6/2.6 after 1000 Imagine steps and 0.9/1.5 after 3000 (J = 4,
+  w = 1.5; zero start noise, J = 10 or averaging 8 samples did not help), the Focus features
+  1.4/2.1 after 3000. With 3000 Imagine steps and 8000 policy steps 2/10 succeeded, with 16000
+  policy steps 0/10: within the noise of ten rollouts, so the scale stays as it is;
+- per-feature batch normalisation of vec(Z_t) in the head gave no measurable change (dropped).
 """
 
 from __future__ import annotations
@@ -94,7 +114,7 @@ class DemoScale:
         scene_steps: J of the scenes the policy trains on and acts with.
         seeds: evaluation seeds S.
         rollouts: rollouts N per task and seed.
-        max_steps: rollout step limit (UR5e; the expert's OM demos take 53-60 steps).
+        max_steps: rollout step limit (UR5e; the expert's OM demos take 45-54 steps).
         occlusion: the occluded fraction of the policy image in the occlusion arm.
         view_every: training views every k-th demo step.
         imagine_lr: peak learning rate of stage 3 (the other stages keep ``train.lr``): the
