@@ -61,7 +61,14 @@ What changed and what we measured:
   w = 1.5; zero start noise, J = 10 or averaging 8 samples did not help), the Focus features
   1.4/2.1 after 3000. With 3000 Imagine steps and 8000 policy steps 2/10 succeeded, with 16000
   policy steps 0/10: within the noise of ten rollouts, so the scale stays as it is;
-- per-feature batch normalisation of vec(Z_t) in the head gave no measurable change (dropped).
+- per-feature batch normalisation of vec(Z_t) in the head gave no measurable change (dropped);
+- it is closed-loop drift, not a train/deploy mismatch: fed a training demo's own recorded
+  frames (live renders equal them bit for bit), the deployed policy's commands were within
+  0.1-0.6 cm of the demo's on average with the gripper right on all but one step; run closed
+  loop from the same reset it overshoots by ~0.5 cm per step from the first step on and ends
+  4-18 cm from the block, also on training episodes. Neither 180 demos (Imagine 3000, policy
+  8000 steps: 0/10) nor 1 cm of DART-style position noise while recording (0/10, with 3000 /
+  8000 steps 0/10) changed that.
 """
 
 from __future__ import annotations
