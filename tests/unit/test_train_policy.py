@@ -20,24 +20,31 @@ def _norm(cfg):
     return Normalizer(torch.full((a,), 2.0), torch.full((a,), 4.0), torch.ones(p), torch.ones(p))
 
 
-def test_objective_trains_readout_and_head_on_normalised_actions(cfg):
-    parts = fresh_policy(cfg, _norm(cfg))
-    b, t, m, d = 2, 3, cfg.teacher.num_queries, cfg.d
+def _batch(cfg, action):
+    """Windows of cached scenes carrying ``action`` (B, T, A)."""
     from lifd.train.windows import WindowBatch
 
+    b, t = action.shape[:2]
     zeros = torch.zeros(b, t, dtype=torch.bool)
-    batch = WindowBatch(
-        lst=torch.zeros(b, t, cfg.num_tokens, d),
+    return WindowBatch(
+        lst=torch.zeros(b, t, cfg.num_tokens, cfg.d),
         proprio=torch.randn(b, t, cfg.policy.proprio_dim),
-        action=torch.full((b, t, cfg.policy.action_dim), 2.0),  # the mean: 0 once normalised
+        action=action,
         language=torch.randn(b, t, cfg.policy.language_dim),
         valid=~zeros,
         episode_start=zeros,
         episode=torch.zeros(b, dtype=torch.long),
         start=torch.zeros(b, dtype=torch.long),
         view_row=torch.full((b, t), -1),
-        scene=torch.randn(b, t, m, d),
+        scene=torch.randn(b, t, cfg.teacher.num_queries, cfg.d),
     )
+
+
+def test_objective_trains_readout_and_head_on_normalised_actions(cfg):
+    parts = fresh_policy(cfg, _norm(cfg))
+    b, t = 2, 3
+    # The mean action: 0 once normalised.
+    batch = _batch(cfg, torch.full((b, t, cfg.policy.action_dim), 2.0))
     objective = PolicyObjective(parts, lambda_tv=0.0)
     loss, scalars = objective(batch, torch.Generator().manual_seed(0))
     torch.autograd.backward(loss)
@@ -52,27 +59,13 @@ def test_objective_trains_readout_and_head_on_normalised_actions(cfg):
 def test_objective_scores_gripper_levels_against_the_demonstrated_one(cfg):
     from dataclasses import replace
 
-    from lifd.train.windows import WindowBatch
-
     levels = (0.0, 0.647)
     cfg = replace(cfg, policy=replace(cfg.policy, gripper_levels=levels))
     parts = fresh_policy(cfg, _norm(cfg))
-    b, t, m, d = 2, 3, cfg.teacher.num_queries, cfg.d
-    zeros = torch.zeros(b, t, dtype=torch.bool)
+    b, t = 2, 3
     action = torch.full((b, t, cfg.policy.action_dim), 2.0)
     action[..., -1] = torch.tensor([[0.0, 0.6, 0.7], [0.1, 0.0, 0.65]])  # levels 0 1 1 / 0 0 1
-    batch = WindowBatch(
-        lst=torch.zeros(b, t, cfg.num_tokens, d),
-        proprio=torch.randn(b, t, cfg.policy.proprio_dim),
-        action=action,
-        language=torch.randn(b, t, cfg.policy.language_dim),
-        valid=~zeros,
-        episode_start=zeros,
-        episode=torch.zeros(b, dtype=torch.long),
-        start=torch.zeros(b, dtype=torch.long),
-        view_row=torch.full((b, t), -1),
-        scene=torch.randn(b, t, m, d),
-    )
+    batch = _batch(cfg, action)
     loss, scalars = PolicyObjective(parts, lambda_tv=0.0)(batch, torch.Generator())
     out = parts.predict(batch.scene, batch.proprio, batch.language, torch.Generator())
     a = cfg.policy.action_dim
