@@ -68,7 +68,9 @@ What changed and what we measured:
   loop from the same reset it overshoots by ~0.5 cm per step from the first step on and ends
   4-18 cm from the block, also on training episodes. Neither 180 demos (Imagine 3000, policy
   8000 steps: 0/10) nor 1 cm of DART-style position noise while recording (0/10, with 3000 /
-  8000 steps 0/10) changed that.
+  8000 steps 0/10) changed that. The privileged policy acting on a block position off by a
+  per-episode Gaussian error still succeeded 12/20 at 1 cm and 9/20 at 2 cm, so the Focus
+  features' 1.4/2.1 cm would do: the policy does not learn to use them.
 """
 
 from __future__ import annotations
