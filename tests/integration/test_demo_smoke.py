@@ -8,6 +8,7 @@ trained policy, the expert and both baselines. Whether the policy succeeds is no
 import json
 import math
 
+import numpy as np
 import pytest
 
 from lifd.cli.main import main
@@ -112,3 +113,27 @@ def test_rerun_into_the_same_folder_skips_every_phase(run, capsys):
     assert out.count("done before, skipped") == 8
     assert str(run) in out
     assert (run / "model" / "model.safetensors").stat().st_mtime_ns == before
+
+
+def test_probe_diagnostic_on_the_demo_run(run, tmp_path, capsys):
+    from lifd.eval.probes import REPRESENTATIONS, object_starts
+
+    out = tmp_path / "probe"
+    args = ["diagnose", "probe", "--policy", str(run / "model"), "--store", str(run / "demos")]
+    assert main([*args, "--folds", "2", "--probe-steps", "0,5", "--out", str(out)]) == 0
+    assert "| teacher |" in capsys.readouterr().out
+    assert (out / "probe.png").stat().st_size > 0
+    data = json.loads((out / "probe.json").read_text())
+    assert data["steps"] == [0, 5]
+    names, starts = object_starts(run / "demos")
+    assert names == ("pink_block",)
+    assert starts.shape == (SCALES["smoke"].demos, 1, 2)
+    for rep in ("mean", *REPRESENTATIONS):
+        for step in ("0", "5"):  # the smoke demos carry views every 5 steps
+            err, se = data["error_cm"][rep][step]
+            assert _finite(err)
+            assert _finite(se)
+            assert err >= 0
+    # Two episodes in two folds: the mean predictor of each is the other one.
+    gap = 100 * float(np.linalg.norm(starts[0, 0] - starts[1, 0]))
+    assert data["error_cm"]["mean"]["0"][0] == pytest.approx(gap, rel=1e-6)

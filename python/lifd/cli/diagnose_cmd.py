@@ -4,7 +4,9 @@ Kinds: ``sci`` (rollout SCI against the frozen teacher), ``occlusion`` (success 
 0-60 % random occluders), ``memory`` (memory zeroed at steps 10/20/40 on LR against the
 unzeroed control), ``roi`` (gray ROI at steps 12-24: stepwise SCI, ΔSCI_mask, T_rec),
 ``ablation`` and ``staged-vs-joint`` (variants against a control, same episodes), ``latency``
-(policy update time at J = 50/35/20, device named). Files go to ``<out>/<kind>.{png,md,json}``.
+(policy update time at J = 50/35/20, device named), ``probe`` (linear probes of the task
+objects' positions from the LST, ``S*``, ``Ŝ`` and the Focus features of a demo store's episodes:
+where the scene is lost, `lifd.eval.probes`). Files go to ``<out>/<kind>.{png,md,json}``.
 """
 
 from __future__ import annotations
@@ -15,7 +17,16 @@ from typing import Any
 from lifd.cli.eval_cmd import add_run_arguments, parse_methods, run_settings
 from lifd.errors import ConfigError
 
-KINDS = ("sci", "occlusion", "memory", "roi", "ablation", "staged-vs-joint", "latency")
+KINDS = (
+    "sci",
+    "occlusion",
+    "memory",
+    "roi",
+    "ablation",
+    "staged-vs-joint",
+    "latency",
+    "probe",
+)
 
 
 def _ints(text: str, what: str) -> list[int]:
@@ -32,7 +43,9 @@ def _any_checkpoint(methods: dict[str, Any]) -> bool:
 def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action is private
     """Registers ``lifd diagnose``."""
     parser = sub.add_parser(
-        "diagnose", help="SCI, occlusion, memory, ROI, ablation, latency", description=__doc__
+        "diagnose",
+        help="SCI, occlusion, memory, ROI, ablation, latency, probe",
+        description=__doc__,
     )
     parser.add_argument("kind", choices=KINDS, help="which diagnostic")
     add_run_arguments(
@@ -43,6 +56,9 @@ def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action i
     parser.add_argument("--control", default=None, help="ablation: the control's label (first)")
     parser.add_argument("--j", default="50,35,20", help="latency: RF steps J")
     parser.add_argument("--repeats", type=int, default=20, help="latency: timed calls per J")
+    parser.add_argument("--store", default=None, help="probe: the UR5e demo store to probe on")
+    parser.add_argument("--probe-steps", default="0,5,10", help="probe: episode steps")
+    parser.add_argument("--folds", type=int, default=5, help="probe: cross-validation folds")
     parser.set_defaults(run=run)
 
 
@@ -52,8 +68,10 @@ def run(args: argparse.Namespace) -> int:
     from lifd.eval.latency import latency_sweep
     from lifd.eval.roi import roi_mask_diagnostic
 
-    methods = parse_methods(args)
     kind = args.kind
+    if kind == "probe":
+        return _probe(args)
+    methods = parse_methods(args)
     if kind == "latency":
         settings = run_settings(args, methods, kind=kind)
         label, factory = next(iter(methods.items()))
@@ -109,6 +127,29 @@ def run(args: argparse.Namespace) -> int:
         settings = run_settings(args, methods, need_teacher=has_teacher, kind=kind)
         name = "ablation" if kind == "ablation" else "staged_vs_joint"
         diag = dg.compare_methods(methods, settings, args.out, control=control, name=name)
+    print(diag.markdown())
+    print("wrote " + ", ".join(str(p) for p in diag.paths))
+    return 0
+
+
+def _probe(args: argparse.Namespace) -> int:
+    """``lifd diagnose probe --policy MODEL --store DEMOS``."""
+    from lifd.eval.probes import probe_diagnostic
+
+    methods = parse_methods(args, baselines=False)
+    models = [s for s in methods.values() if s.is_checkpoint]
+    if len(methods) != 1 or not models:
+        raise ConfigError("probe needs --policy with exactly one checkpoint folder")
+    if args.store is None:
+        raise ConfigError("probe needs --store, the demo store to probe on")
+    diag = probe_diagnostic(
+        models[0].name,
+        args.store,
+        args.out,
+        steps=_ints(args.probe_steps, "--probe-steps"),
+        folds=args.folds,
+        scene_steps=args.steps if args.steps is not None else 4,
+    )
     print(diag.markdown())
     print("wrote " + ", ".join(str(p) for p in diag.paths))
     return 0
