@@ -506,17 +506,10 @@ def phase_policy(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
 
 
 def _with_gripper_levels(s: DemoSettings, cfg: LifdConfig) -> LifdConfig:
-    """``cfg`` with the training demos' gripper commands as ``policy.gripper_levels``.
+    """``cfg`` with the training demos' gripper commands as ``policy.gripper_levels``."""
+    from lifd.do.actions import with_store_gripper_levels
 
-    The policy stage trains a head that scores these levels (`lifd.do.policy`), and the model
-    keeps them so its gripper output is one of them.
-    """
-    from lifd.data.store import EpisodeStore
-    from lifd.do.actions import gripper_levels
-
-    with EpisodeStore.open(s.out / "train-demos") as store:
-        actions = np.concatenate([store.read(i, "action") for i in range(len(store))])
-    return replace(cfg, policy=replace(cfg.policy, gripper_levels=gripper_levels(actions)))
+    return with_store_gripper_levels(cfg, s.out / "train-demos")
 
 
 def phase_model(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:

@@ -111,3 +111,37 @@ def test_the_agent_acts_in_environment_units_through_the_checkpoint_coding(tmp_p
     # The gripper is the best-scored level, the same under both codings.
     assert float(raw[6]) in (pytest.approx(0.0, abs=1e-6), pytest.approx(0.647, abs=1e-6))
     assert float(action[6]) == pytest.approx(float(raw[6]), abs=1e-6)
+
+
+def _store_with_grippers(path, grippers):
+    from lifd.data import EpisodeStore, Field
+
+    with EpisodeStore.create(path, [Field("action", "f32", (7,))]) as store:
+        for values in grippers:
+            action = np.zeros((len(values), 7), dtype=np.float32)
+            action[:, 6] = values
+            store.begin_episode({})
+            store.extend({"action": action})
+            store.end_episode()
+    return path
+
+
+def test_store_gripper_levels_are_taken_when_few(tmp_path):
+    from lifd.do.actions import with_store_gripper_levels
+
+    store = _store_with_grippers(tmp_path / "s", [[0.647, 0.647, 0.0], [0.647, 0.765]])
+    cfg = preset("tiny")
+    out = with_store_gripper_levels(cfg, store)
+    assert out.policy.gripper_levels == (0.0, 0.647, 0.765)
+    assert dataclasses.replace(out, policy=cfg.policy) == cfg  # nothing else changed
+
+
+def test_store_gripper_levels_leave_continuous_and_preset_levels(tmp_path):
+    from lifd.do.actions import with_store_gripper_levels
+
+    continuous = _store_with_grippers(tmp_path / "c", [np.linspace(0, 1, 20)])
+    cfg = preset("tiny")
+    assert with_store_gripper_levels(cfg, continuous).policy.gripper_levels == ()
+    given = apply_overrides(cfg, ["policy.gripper_levels=[0.0,1.0]"])
+    few = _store_with_grippers(tmp_path / "f", [[0.2, 0.4]])
+    assert with_store_gripper_levels(given, few).policy.gripper_levels == (0.0, 1.0)

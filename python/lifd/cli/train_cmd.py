@@ -190,8 +190,14 @@ def _run_store_stage(args: argparse.Namespace, cfg: Any, out: Path) -> int:  # n
         raise ConfigError(f"--store {args.store!r} is not a folder")
     if not 0.0 <= args.held_out < 1.0:
         raise ConfigError(f"--held-out must be in [0, 1), got {args.held_out}")
+    from lifd.do.actions import with_store_gripper_levels
     from lifd.train.distributed import init_from_env, shutdown
 
+    if args.stage != "imagine" and not cfg.policy.gripper_levels:
+        cfg = with_store_gripper_levels(cfg, args.store)
+        if cfg.policy.gripper_levels:
+            levels = ", ".join(f"{v:g}" for v in cfg.policy.gripper_levels)
+            print(f"the store's gripper commands are levels ({levels}): the policy scores them")
     where = init_from_env()
     common: dict[str, Any] = {
         "steps": args.steps,

@@ -24,14 +24,15 @@ for "holding": we measured an unsnapped first command of 0.52 for 0.647 make it 
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import numpy.typing as npt
 
-from lifd.config import PolicyConfig
+from lifd.config import LifdConfig, PolicyConfig
 from lifd.errors import ShapeError
 
-__all__ = ["ActionCoding", "canonical_rotvec", "gripper_levels"]
+__all__ = ["ActionCoding", "canonical_rotvec", "gripper_levels", "with_store_gripper_levels"]
 
 FloatArray = npt.NDArray[np.float32]
 
@@ -68,6 +69,34 @@ def gripper_levels(actions: npt.ArrayLike, most: int = 4) -> tuple[float, ...]:
     """
     values = np.unique(np.round(np.asarray(actions, dtype=np.float64)[:, -1], 3))
     return tuple(float(v) for v in values) if len(values) <= most else ()
+
+
+def with_store_gripper_levels(config: LifdConfig, store: str | os.PathLike[str]) -> LifdConfig:
+    """``config`` with ``policy.gripper_levels`` from a demo store's actions, unless already set.
+
+    The policy stage then trains a head that scores the levels (`lifd.do.policy`) and the
+    model keeps them, so its gripper output is one of them. A store whose gripper commands are
+    continuous (more than a few distinct values) leaves the config as it is.
+
+    Args:
+        config: the whole config.
+        store: the demo store the policy trains on (its ``action`` field).
+
+    Returns:
+        The config, changed only in ``policy.gripper_levels``.
+    """
+    from dataclasses import replace
+
+    from lifd.data.store import EpisodeStore
+
+    if config.policy.gripper_levels:
+        return config
+    with EpisodeStore.open(store) as demos:
+        parts = [demos.read(i, "action") for i in range(len(demos))]
+    if not parts:
+        return config
+    levels = gripper_levels(np.concatenate(parts))
+    return replace(config, policy=replace(config.policy, gripper_levels=levels))
 
 
 class ActionCoding:
