@@ -71,6 +71,25 @@ What changed and what we measured:
   8000 steps 0/10) changed that. The privileged policy acting on a block position off by a
   per-episode Gaussian error still succeeded 12/20 at 1 cm and 9/20 at 2 cm, so the Focus
   features' 1.4/2.1 cm would do: the policy does not learn to use them.
+
+Later on December 24 (same machine) we followed the heading. In the demos the arm travels on a
+straight line from its start to above the block, so the direction of the first step decides the
+grasp; closed loop the policy's first steps point the demos' mean way, and from then on its own
+TCP position (on another demo's line) tells it to continue. `lifd diagnose probe` (ridge probes
+of the block's start position, Euclidean cm at steps 0 / 5 / 10; mean predictor 9.5) shows why:
+the LST carries it (3.8 / 2.7 / 2.0) and the teacher's S* does (3.3 / 1.5 / 1.5), but Ŝ does not
+(7.1 / 7.3 / 4.7) until the arm stands above the block, and the Focus features follow Ŝ
+(7.4 / 7.2 / 5.0). Offline (a run with ``view_every`` 1, so S* exists at every step), a Do head
+fed S* instead of Ŝ did no better than one fed nothing (held-out heading error over steps 0-8:
+0.54 vs 0.57 cm per step through slots, 0.58 with
+vec(S*) as it comes) until each feature was standardised with the training set's statistics
+(vec(S*): 0.21; the LST: 0.26; Ŝ: 0.50). So two links are weak: Imagine at the start of an
+episode, and the slots (standardised slot features of S*: 0.49; with the evaluation noise also
+in training: 0.40). What did not move the closed-loop miss (~8 cm mean closest approach, 0/10):
+the policy trained on S* through the slots and run with the teacher fed the seven rendered
+views; masking the arm's position out of the proprioception; fixed slot noise; zero start noise;
+DART noise with a reactive expert; a larger arm start jitter; S* targets at every step;
+``imagine.position_scale`` 10; an auxiliary block-position head with the policy reading only it.
 """
 
 from __future__ import annotations

@@ -33,6 +33,9 @@ def test_staged_run_improves_teacher_imagine_and_policy(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "SCI of generated tokens" in out
     assert "policy validation L1" in out
+    # The store's last action component takes three values: suggested, not applied.
+    assert "--set policy.gripper_levels=[0.157,0.863,0.902]" in out
+    assert "gripper_levels: []" in (tmp_path / "run" / "policy" / "config.yaml").read_text()
     report = json.loads((tmp_path / "run" / "report.json").read_text())
     teacher, sci, l1 = report["teacher"], report["sci"], report["policy_l1"]
     # The teacher's two subsets agree better on held-out views, without collapse.

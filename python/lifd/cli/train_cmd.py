@@ -194,10 +194,16 @@ def _run_store_stage(args: argparse.Namespace, cfg: Any, out: Path) -> int:  # n
     from lifd.train.distributed import init_from_env, shutdown
 
     if args.stage != "imagine" and not cfg.policy.gripper_levels:
-        cfg = with_store_gripper_levels(cfg, args.store)
-        if cfg.policy.gripper_levels:
-            levels = ", ".join(f"{v:g}" for v in cfg.policy.gripper_levels)
-            print(f"the store's gripper commands are levels ({levels}): the policy scores them")
+        # A hint, not a default: a store's last action component may be few-valued without
+        # being a discrete gripper command (the procedural test stores are).
+        found = with_store_gripper_levels(cfg, args.store).policy.gripper_levels
+        if found:
+            levels = ",".join(f"{v:g}" for v in found)
+            print(
+                f"the store's gripper commands take {len(found)} values; "
+                f"--set policy.gripper_levels=[{levels}] trains the policy to score them "
+                "(as lifd demo does)"
+            )
     where = init_from_env()
     common: dict[str, Any] = {
         "steps": args.steps,

@@ -76,7 +76,9 @@ def with_store_gripper_levels(config: LifdConfig, store: str | os.PathLike[str])
 
     The policy stage then trains a head that scores the levels (`lifd.do.policy`) and the
     model keeps them, so its gripper output is one of them. A store whose gripper commands are
-    continuous (more than a few distinct values) leaves the config as it is.
+    continuous (more than a few distinct values) leaves the config as it is. ``lifd demo``
+    applies it to its expert demos; ``lifd train`` only suggests it, because a store's last
+    action component may be few-valued without being a gripper command.
 
     Args:
         config: the whole config.
