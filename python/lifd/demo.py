@@ -89,7 +89,13 @@ in training: 0.40). What did not move the closed-loop miss (~8 cm mean closest a
 the policy trained on S* through the slots and run with the teacher fed the seven rendered
 views; masking the arm's position out of the proprioception; fixed slot noise; zero start noise;
 DART noise with a reactive expert; a larger arm start jitter; S* targets at every step;
-``imagine.position_scale`` 10; an auxiliary block-position head with the policy reading only it.
+``imagine.position_scale`` 10; an auxiliary block-position head with the policy reading only it;
+the Do head on standardised vec(S*), run with the teacher fed the rendered views (0/10, with
+some runs leaving the workspace). What a state-based Do head makes of the same 60 demos, on the
+same ten evaluation episodes: given the true block xy alone, 0/10 (closest approach 2.1 cm);
+given block xy, block yaw, bowl xy and place xy, 5/10 (1.1 cm); given those eight numbers as a
+ridge regression reads them off the first frame's LST, 1/10 (2.7 cm). At this scale the
+perception would have to recover the block's yaw and the bowl as well as its position.
 """
 
 from __future__ import annotations
