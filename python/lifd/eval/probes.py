@@ -41,7 +41,13 @@ import numpy.typing as npt
 
 from lifd.errors import ConfigError, InvalidInputError
 
-__all__ = ["REPRESENTATIONS", "object_starts", "probe_diagnostic", "ridge_cv_errors"]
+__all__ = [
+    "REPRESENTATIONS",
+    "collect_features",
+    "object_starts",
+    "probe_diagnostic",
+    "ridge_cv_errors",
+]
 
 REPRESENTATIONS = ("lst", "teacher", "scene", "focus")
 """The representations probed, in pipeline order."""
