@@ -629,6 +629,13 @@ def _group(groups: list[dict[str, Any]], method: str, label: str = "none") -> di
     raise ConfigError(f"no evaluation group {method!r} / {label!r}")
 
 
+def _cm(stat: Mapping[str, Any] | None) -> str:
+    if not stat or stat.get("mean") is None:
+        return "-"
+    se = stat.get("se")
+    return f"{stat['mean']:.1f}" + ("" if se is None else f" ± {se:.1f}")
+
+
 def _pct(stat: Mapping[str, Any] | None) -> str:
     if not stat or stat.get("mean") is None:
         return "-"
@@ -657,7 +664,8 @@ def phase_report(s: DemoSettings, phases: _Phases, wall: float) -> dict[str, Any
     table = []
     for method, label in arms:
         avg = _group(groups, method, label)["average"]
-        table.append([method, label, _pct(avg["success"]), _num(avg["sci"])])
+        near = avg.get("closest_approach_cm")
+        table.append([method, label, _pct(avg["success"]), _num(avg["sci"]), _cm(near)])
     policy = _group(groups, "lifd")["average"]["success"]["mean"]
     baseline = max(_group(groups, m)["average"]["success"]["mean"] for m in ("hold", "random"))
     verdict = {"policy_success": policy, "best_trivial_baseline": baseline}
@@ -743,7 +751,7 @@ def _markdown(
         "",
         "## Closed-loop success",
         "",
-        md(["method", "perturbation", "success %", "SCI"], table),
+        md(["method", "perturbation", "success %", "SCI", "closest approach [cm]"], table),
         "",
         f"Policy {100 * v['policy_success']:.0f}% vs best trivial baseline "
         f"{100 * v['best_trivial_baseline']:.0f}%: "
@@ -778,6 +786,9 @@ def _markdown(
         "## Wall time [s]",
         "",
         md(["phase", "seconds"], [[k, f"{t:.0f}"] for k, t in report["seconds"].items()]),
+        "",
+        "Closest approach: the least distance between the gripper's tool point and a task "
+        "object over an episode, mean ± SE (it shows progress a failing policy still makes).",
         "",
         "Plots: `plots/success.png`, `plots/sci.png`. Rollouts: `eval/rollouts.json`.",
     ]

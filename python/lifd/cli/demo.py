@@ -90,7 +90,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"run folder: {s.out}", flush=True)
     result = run_demo(s, echo=lambda line: print(line, flush=True))
     print()
-    print(format_table(["method", "perturbation", "success %", "SCI"], result.table))
+    print(
+        format_table(
+            ["method", "perturbation", "success %", "SCI", "closest approach [cm]"], result.table
+        )
+    )
     v = result.verdict
     print(
         f"\npolicy {100 * v['policy_success']:.0f}% vs best trivial baseline "

@@ -243,6 +243,20 @@ class SuiteEvalEnv:
             return self._proprio[6:13].astype(np.float32).copy()
         return np.zeros_like(self.action_low)
 
+    def approach_distance(self) -> float | None:
+        """Distance [m] from the gripper's tool point to the nearest task object, now.
+
+        UR5e: the TCP site to the centres of the family's task bodies
+        (`lifd.envs.ur5e.world.TaskWorld.task_bodies`); other suites: None. Rollouts keep its
+        minimum, the episode's closest approach: a measure of progress that a failing policy
+        still has (did it get near the object at all?).
+        """
+        if self.suite.name != "ur5e":
+            return None
+        world = self.env.world
+        tcp = np.asarray(world.data.site_xpos[world.handles.tcp_site], dtype=np.float64)
+        return float(min(np.linalg.norm(world.pose(n)[0] - tcp) for n in world.task_bodies))
+
     def make_expert(self) -> Any:  # noqa: ANN401 - the suite's Expert
         """The suite's scripted expert for this environment."""
         return self.suite.make_expert(self.env)

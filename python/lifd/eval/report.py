@@ -48,19 +48,30 @@ def summarize_group(rollouts: Sequence[RolloutResult]) -> dict[str, Any]:
     """Per-task and average success / SCI / steps of one method under one perturbation.
 
     Returns:
-        ``{"tasks": {task: {"success", "sci", "mean_steps", "mean_act_ms"}}, "average":
-        {"success", "sci"}}`` with :meth:`MeanSE.to_json` objects (``sci`` None without SCI).
+        ``{"tasks": {task: {"success", "sci", "closest_approach_cm", "mean_steps",
+        "mean_act_ms"}}, "average": {"success", "sci", "closest_approach_cm"}}`` with
+        :meth:`MeanSE.to_json` objects (``sci`` None without SCI, ``closest_approach_cm`` None
+        where the environment measures no approach).
     """
     tasks: dict[str, Any] = {}
     success: dict[str, MeanSE] = {}
+    near: dict[str, MeanSE] = {}
     for task in dict.fromkeys(r.key.task for r in rollouts):
         mine = [r for r in rollouts if r.key.task == task]
         success[task] = task_stat([(r.key.seed_index, float(r.success)) for r in mine])
         with_sci = [(r.key.seed_index, float(r.sci)) for r in mine if r.sci is not None]
+        with_near = [
+            (r.key.seed_index, 100.0 * r.closest_approach)
+            for r in mine
+            if r.closest_approach is not None
+        ]
+        if with_near:
+            near[task] = task_stat(with_near)
         times = np.concatenate([r.act_seconds for r in mine]) if mine else np.zeros(0)
         tasks[task] = {
             "success": success[task].to_json(),
             "sci": task_stat(with_sci).to_json() if with_sci else None,
+            "closest_approach_cm": near[task].to_json() if task in near else None,
             "mean_steps": float(np.mean([r.steps for r in mine])),
             "mean_act_ms": float(times.mean() * 1e3) if times.size else None,
         }
@@ -70,6 +81,7 @@ def summarize_group(rollouts: Sequence[RolloutResult]) -> dict[str, Any]:
         "average": {
             "success": suite_average(success).to_json(),
             "sci": None if sci_avg is None else sci_avg.to_json(),
+            "closest_approach_cm": suite_average(near).to_json() if near else None,
         },
     }
 

@@ -111,6 +111,8 @@ class RolloutResult:
         proprio: (H, P) float32 (when kept).
         actions: (H, A) float32 (when kept).
         instruction: the episode's instruction.
+        closest_approach: the least distance [m] between the gripper and a task object over
+            the episode, from the environment's ``approach_distance`` (None without one).
         extra: anything else (``"video"``: the MP4 written for this episode).
     """
 
@@ -128,6 +130,7 @@ class RolloutResult:
     actions: npt.NDArray[np.float32] | None = None
     instruction: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
+    closest_approach: float | None = None
 
     @property
     def stepwise_sci(self) -> npt.NDArray[np.float64] | None:
@@ -149,6 +152,9 @@ class RolloutResult:
             "mean_act_ms": float(self.act_seconds.mean() * 1e3) if self.steps else None,
             "sci": self.sci,
             "stepwise_sci": None if self.c is None else (1.0 - self.c).tolist(),
+            "closest_approach_cm": None
+            if self.closest_approach is None
+            else 100.0 * self.closest_approach,
         }
 
 
@@ -238,6 +244,7 @@ def run_rollout(
     targets: list[npt.NDArray[np.float32]] = []
     success, first_success, step = False, None, 0
     instruction = str(obs["instruction"])
+    near = _approach(env, None)
     while step < env.max_steps:
         if step in zero_at:
             policy.zero_memory()  # type: ignore[attr-defined]
@@ -260,6 +267,7 @@ def run_rollout(
             actions.append(action)
         out = env.step(action)
         obs = out.observation
+        near = _approach(env, near)
         if out.success and not success:
             success, first_success = True, step
         step += 1
@@ -280,7 +288,17 @@ def run_rollout(
         proprio=np.stack(proprio) if keep and proprio else None,
         actions=np.stack(actions) if keep and actions else None,
         instruction=instruction,
+        closest_approach=near,
     )
+
+
+def _approach(env: Any, best: float | None) -> float | None:  # noqa: ANN401 - an EvalEnv
+    """The smaller of ``best`` and the environment's current approach distance (if it has one)."""
+    fn = getattr(env, "approach_distance", None)
+    now = fn() if callable(fn) else None
+    if now is None:
+        return best
+    return float(now) if best is None else min(best, float(now))
 
 
 def _episode_sci(
