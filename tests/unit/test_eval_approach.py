@@ -64,3 +64,16 @@ def test_ur5e_distance_is_from_the_tool_point_to_the_nearest_task_object():
         assert 0.05 < env.approach_distance() < 1.0  # the arm starts above the table
     finally:
         env.close()
+
+
+def test_markdown_has_an_approach_table_only_when_measured():
+    from lifd.eval.report import summary_markdown
+
+    measured = run_rollout(
+        NearingEnv("A", FakeEnvSpec(check_step=99, max_steps=3)), StandInPolicy(), key()
+    )
+    text = summary_markdown(summarize([measured]))
+    assert "Closest approach" in text
+    assert "| **average** | 10.0" in text
+    plain = run_rollout(FakeEnvSpec(check_step=99, max_steps=3).make("A"), StandInPolicy(), key())
+    assert "Closest approach" not in summary_markdown(summarize([plain]))

@@ -154,10 +154,11 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> s
 
 
 def summary_markdown(summary: dict[str, Any], title: str = "Evaluation") -> str:
-    """Markdown of a :func:`summarize` result: a success table (and an SCI table) per perturbation.
+    """Markdown of a :func:`summarize` result: success, SCI and closest-approach tables.
 
-    Rows are the tasks and their average (mean of task means); columns the methods; cells are
-    ``mean ± SE`` (success in percent).
+    One set per perturbation; the SCI and closest-approach tables only where the rollouts
+    measured them. Rows are the tasks and their average (mean of task means); columns the
+    methods; cells are ``mean ± SE`` (success in percent, approach in cm).
     """
     lines = [f"# {title}", ""]
     ctx = {k: v for k, v in summary.items() if k not in ("groups", "rollouts", "tasks")}
@@ -186,6 +187,30 @@ def summary_markdown(summary: dict[str, Any], title: str = "Evaluation") -> str:
             sci_rows.append(["**average**", *[_cell(g["average"]["sci"], 1, 3) for g in mine]])
             sci_header = ["task", *[f"{g['method']} SCI" for g in mine]]
             lines += ["SCI (lower is better):", "", markdown_table(sci_header, sci_rows), ""]
+        if any(g["average"].get("closest_approach_cm") is not None for g in mine):
+            near_rows: list[list[object]] = [
+                [
+                    task,
+                    *[
+                        _cell(g["tasks"].get(task, {}).get("closest_approach_cm"), 1, 1)
+                        for g in mine
+                    ],
+                ]
+                for task in tasks
+            ]
+            near_rows.append(
+                [
+                    "**average**",
+                    *[_cell(g["average"].get("closest_approach_cm"), 1, 1) for g in mine],
+                ]
+            )
+            near_header = ["task", *[f"{g['method']} cm" for g in mine]]
+            lines += [
+                "Closest approach of the gripper to a task object [cm] (lower is nearer):",
+                "",
+                markdown_table(near_header, near_rows),
+                "",
+            ]
     return "\n".join(lines)
 
 
