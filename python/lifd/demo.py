@@ -94,8 +94,11 @@ the Do head on standardised vec(S*), run with the teacher fed the rendered views
 some runs leaving the workspace). What a state-based Do head makes of the same 60 demos, on the
 same ten evaluation episodes: given the true block xy alone, 0/10 (closest approach 2.1 cm);
 given block xy, block yaw, bowl xy and place xy, 5/10 (1.1 cm); given those eight numbers as a
-ridge regression reads them off the first frame's LST, 1/10 (2.7 cm). At this scale the
-perception would have to recover the block's yaw and the bowl as well as its position.
+ridge regression reads them off the first frame's LST, 1/10 (2.7 cm). With 180 demos: true
+numbers 7/10, LST-read numbers **5/10** (random 1/10), while the trained LIFD policy stayed at
+0/10 (closest approach 7.9 cm) and the probe of Ŝ at step 0 at 7.2 cm (LST 1.8, S* 1.9; mean
+predictor 8.9). So at 180 demos the view carries enough to act on; what Imagine makes of it at
+the start of an episode is what the policy lacks.
 """
 
 from __future__ import annotations
