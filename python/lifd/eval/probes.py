@@ -161,17 +161,6 @@ def object_starts(store: str | os.PathLike[str]) -> tuple[tuple[str, ...], Float
     return names, np.asarray(rows, dtype=np.float64)
 
 
-def _frames(rgb: npt.NDArray[np.uint8], size: int) -> Any:  # noqa: ANN401 - a torch.Tensor
-    """(S, h, w, 3) uint8 -> (S, 3, size, size) float in [0, 1] (resized like the policy)."""
-    import torch
-    import torch.nn.functional as F  # noqa: N812
-
-    x = torch.from_numpy(np.array(rgb, dtype=np.uint8)).permute(0, 3, 1, 2).float().div_(255.0)
-    if x.shape[-2:] != (size, size):
-        x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True).clamp_(0, 1)
-    return x
-
-
 def collect_features(
     model: Any,  # noqa: ANN401 - a lifd.model.LifdModel
     store: str | os.PathLike[str],
@@ -201,6 +190,7 @@ def collect_features(
     import torch
 
     from lifd.data.schema import DemoReader
+    from lifd.train.cache import images_to_tensor
 
     wanted = sorted({int(s) for s in steps})
     if not wanted or wanted[0] < 0:
@@ -220,7 +210,7 @@ def collect_features(
             if length <= last:
                 raise InvalidInputError(f"episode {i} has {length} steps; step {last} was asked")
             rgb = reader.store.read(i, "rgb", 0, last + 1)
-            lst = model.lst(_frames(rgb, size))  # (T, N, d)
+            lst = model.lst(images_to_tensor(rgb, size))  # (T, N, d)
             memory = None
             for t in range(last + 1):
                 memory, ctx = model.imagine.step(lst[t : t + 1], memory)
@@ -234,7 +224,9 @@ def collect_features(
             for t in wanted:
                 if t in have:
                     views = reader.views(i, [t])["views_rgb"][0]  # (V, h, w, 3)
-                    target = model.teacher_targets(model.lst(_frames(views, size))[None])[0]
+                    target = model.teacher_targets(model.lst(images_to_tensor(views, size))[None])[
+                        0
+                    ]
                     out["teacher"][t].append(target.flatten().double().numpy())
     count = len(reader)
     return {
