@@ -27,7 +27,7 @@ def scene(b=3, m=M, seed=0):
 
 def slots_module(iterations=CFG.focus.iterations, eps=CFG.focus.eps_attn, seed=0):
     torch.manual_seed(seed)
-    return SlotAttention(D, K, iterations, eps, CFG.focus.mlp_hidden)
+    return SlotAttention(D, K, M, iterations, eps, CFG.focus.mlp_hidden)
 
 
 def test_shapes_and_every_parameter_gets_a_gradient():
@@ -159,7 +159,7 @@ def test_eval_is_deterministic_with_distinct_slots_and_saved_noise():
     z0 = module.initial_slots(x)
     assert torch.cdist(z0[0], z0[0]).fill_diagonal_(1.0).min() > 1e-3
     assert "eval_noise" in module.state_dict()
-    other = SlotAttention(D, K, CFG.focus.iterations, CFG.focus.eps_attn, 32, eval_seed=7)
+    other = SlotAttention(D, K, M, CFG.focus.iterations, CFG.focus.eps_attn, 32, eval_seed=7)
     assert not torch.allclose(other.eval_noise, module.eval_noise)
 
 
@@ -184,16 +184,16 @@ def test_bad_shapes_raise_shape_errors():
     module = slots_module()
     with pytest.raises(ShapeError, match=r"\(B, M, d\)"):
         module(torch.randn(M, D))
-    with pytest.raises(ShapeError, match=f"d = {D}"):
+    with pytest.raises(ShapeError, match=rf"\(B, {M}, {D}\)"):
         module(torch.randn(2, M, D + 1))
-    with pytest.raises(ShapeError, match="M > 0"):
-        module(torch.randn(2, 0, D))
+    with pytest.raises(ShapeError, match=rf"\(B, {M}, {D}\)"):
+        module(torch.randn(2, M + 1, D))
     with pytest.raises(ShapeError, match="noise"):
         module(scene(), noise=torch.randn(K + 1, D))
     with pytest.raises(InvalidInputError, match="iterations"):
-        SlotAttention(D, K, 0, 1e-8, 32)
+        SlotAttention(D, K, M, 0, 1e-8, 32)
     with pytest.raises(InvalidInputError, match="eps_attn"):
-        SlotAttention(D, K, 3, 0.0, 32)
+        SlotAttention(D, K, M, 3, 0.0, 32)
 
 
 def test_make_readout_follows_the_no_slots_switch():
@@ -212,3 +212,47 @@ def test_make_readout_follows_the_no_slots_switch():
     assert all(p.grad is not None for p in readout.parameters())
     with pytest.raises(ShapeError):
         readout(torch.randn(3, M, D - 1))
+
+
+@pytest.mark.parametrize("no_slots", [False, True])
+def test_scene_statistics_standardise_every_element(no_slots):
+    # Scenes that are a large shared pattern plus a small per-scene part: after
+    # set_scene_statistics the readout sees exactly the standardised per-scene part, so it
+    # gives what the same weights give on those standardised tokens directly.
+    cfg = dataclasses.replace(CFG, ablation=AblationConfig(no_slots=no_slots))
+    torch.manual_seed(0)
+    readout = make_readout(cfg).eval()
+    plain = make_readout(cfg).eval()
+    plain.load_state_dict(readout.state_dict())
+    pattern, spread = 5.0 * torch.randn(M, D), 0.01 + 0.1 * torch.rand(M, D)
+    z = torch.randn(400, M, D, dtype=torch.float64)
+    z = (z - z.mean(0)) / z.std(0, correction=0)  # exactly standard per element
+    scenes = (pattern + spread * z).float()
+    readout.set_scene_statistics(scenes)
+    torch.testing.assert_close(readout.scene_mean, pattern, atol=1e-5, rtol=0)
+    torch.testing.assert_close(readout.scene_std, spread, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(
+        readout(scenes[:3]).features, plain(z[:3].float()).features, atol=1e-4, rtol=1e-4
+    )
+    # They travel with the weights.
+    again = make_readout(cfg)
+    again.load_state_dict(readout.state_dict())
+    torch.testing.assert_close(again.scene_std, readout.scene_std)
+
+
+def test_scene_statistics_floor_and_bad_input():
+    readout = slots_module()
+    scenes = torch.randn(50, M, D)
+    scenes[:, 0, 0] = 3.0  # an element that never varies
+    readout.set_scene_statistics(scenes)
+    floor = 0.01 * float(scenes.std(0, correction=0).mean())
+    assert float(readout.scene_std[0, 0]) == pytest.approx(floor, rel=1e-3)
+    assert bool(torch.isfinite(readout(scenes[:2]).features).all())
+    with pytest.raises(ShapeError, match=r"\(S, M, d\)"):
+        readout.set_scene_statistics(torch.randn(5, M + 1, D))
+    with pytest.raises(InvalidInputError, match=">= 2 finite samples"):
+        readout.set_scene_statistics(torch.randn(1, M, D))
+    bad = torch.randn(4, M, D)
+    bad[1, 2, 3] = float("nan")
+    with pytest.raises(InvalidInputError, match=">= 2 finite samples"):
+        readout.set_scene_statistics(bad)

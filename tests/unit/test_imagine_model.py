@@ -340,3 +340,39 @@ def test_target_statistics_scale_the_flow_and_travel_with_the_weights():
     torch.testing.assert_close(again.target_scale, model.target_scale)
     with pytest.raises(InvalidInputError, match="2 finite targets"):
         model.set_target_statistics(targets[:1])
+
+
+def test_condition_statistics_standardise_the_lst_before_memory_and_fusion():
+    # LST that are a large shared pattern plus a small per-frame part: with the statistics
+    # set, memory, context, loss and samples are what the same weights give on the
+    # standardised part directly.
+    model = make()
+    plain = make(seed=1)
+    plain.load_state_dict(model.state_dict())
+    pattern, spread = 4.0 * randn(N, D, seed=3), 0.02 + 0.1 * randn(N, D, seed=4).abs()
+    z = randn(300, N, D, seed=5).double()
+    z = ((z - z.mean(0)) / z.std(0, correction=0)).float()  # exactly standard per element
+    lst = pattern + spread * z
+    model.set_condition_statistics(lst)
+    torch.testing.assert_close(model.lst_std, spread, atol=1e-5, rtol=1e-4)
+    m_a, ctx_a = model.step(lst[:2])
+    m_b, ctx_b = plain.step(z[:2])
+    for a, b in ((m_a, m_b), (ctx_a.lst, ctx_b.lst), (ctx_a.readout, ctx_b.readout)):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+    m_a, _ = model.step(lst[2:4], m_a)
+    m_b, _ = plain.step(z[2:4], m_b)
+    torch.testing.assert_close(m_a, m_b, atol=1e-4, rtol=1e-4)
+    noise = randn(2, M, D, seed=6)
+    torch.testing.assert_close(
+        model.sample(ctx_a, 3, noise=noise),
+        plain.sample(ctx_b, 3, noise=noise),
+        atol=1e-4,
+        rtol=1e-4,
+    )
+    again = make(seed=2)
+    again.load_state_dict(model.state_dict())
+    torch.testing.assert_close(again.lst_mean, model.lst_mean)
+    with pytest.raises(ShapeError, match="lst"):
+        model.set_condition_statistics(randn(5, N + 1, D))
+    with pytest.raises(InvalidInputError, match=">= 2 finite samples"):
+        model.set_condition_statistics(lst[:1])

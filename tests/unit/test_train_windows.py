@@ -78,6 +78,19 @@ def test_targets_are_the_teachers_on_view_steps_only(world):
     assert not got[~mask].any()
 
 
+def test_training_lst_for_the_condition_statistics(world):
+    caches = world[3]
+    data = TrainData(caches.frames, caches.targets, held_out=0.2, seed=0)
+    frames = EpisodeStore.open(caches.frames / "store")
+    every = np.concatenate([np.asarray(frames.read(int(e), "lst")) for e in data.train_episodes])
+    assert torch.equal(data.train_lst(), torch.from_numpy(every))  # 28 frames <= the limit
+    thinned = data.train_lst(limit=10)  # every 3rd of 28 frames
+    assert thinned.shape[0] == 10
+    assert torch.equal(thinned, torch.from_numpy(every[::3]))
+    with pytest.raises(InvalidInputError, match="scenes cache"):
+        data.train_scenes()
+
+
 def test_caches_are_reused_and_keyed_by_their_inputs(world, cfg, tmp_path):
     encoder, teacher, caches = world[1], world[2], world[3]
     store = synthetic_demo_store(tmp_path / "one", episodes=1, steps=2, view_every=1)

@@ -41,6 +41,7 @@ from torch import Tensor, nn
 from lifd.config import LifdConfig
 from lifd.errors import InvalidInputError, ShapeError
 from lifd.layers.attention import Mlp
+from lifd.layers.standardize import element_statistics
 
 __all__ = [
     "FocusOutput",
@@ -107,28 +108,74 @@ def weighted_mean(attn: Tensor, values: Tensor, eps: float) -> Tensor:
 class SceneReadout(nn.Module):
     """Base of the two Focus readouts: scene tokens (B, M, d) in, :class:`FocusOutput` out.
 
+    Both readouts first standardise each scene element with training statistics,
+    ``(Ŝ - mu) / sigma`` with ``mu`` and ``sigma`` (M, d) (:meth:`set_scene_statistics`;
+    identity until set). Why (ours; the paper is silent): the teacher's tokens are a large
+    per-token pattern that every scene shares plus a small part that differs between scenes
+    (the block's place among it), so raw tokens hand the slots and the MLP a near-constant
+    input. Measured on OM (December 2026): with 60 demos, the held-out heading error of a Do
+    head over steps 0-8 was 0.58 cm per step on ``vec(S*)`` as it comes (0.57 with no scene at
+    all) and 0.21 with every element standardised; with 180 demos, this standardisation in front
+    of the slots brought the closed-loop policy's mean closest approach to the block from 7.9 to
+    5.3 cm (still no success in 10 rollouts).
+
     Attributes:
         dim: token width d.
         num_slots: K_s.
+        num_tokens: M, the scene tokens per scene.
         output_dim: width of ``FocusOutput.features``, ``K_s * d`` for both readouts.
+        scene_mean, scene_std: (M, d) buffers of the standardisation.
     """
 
-    def __init__(self, dim: int, num_slots: int) -> None:
+    scene_mean: Tensor
+    scene_std: Tensor
+
+    def __init__(self, dim: int, num_slots: int, num_tokens: int) -> None:
         super().__init__()
-        if dim <= 0 or num_slots <= 0:
-            raise InvalidInputError(f"dim ({dim}) and num_slots ({num_slots}) must be positive")
+        if dim <= 0 or num_slots <= 0 or num_tokens <= 0:
+            raise InvalidInputError(
+                f"dim ({dim}), num_slots ({num_slots}) and num_tokens ({num_tokens}) must be "
+                "positive"
+            )
         self.dim = dim
         self.num_slots = num_slots
+        self.num_tokens = num_tokens
         self.output_dim = dim * num_slots
+        self.register_buffer("scene_mean", torch.zeros(num_tokens, dim))
+        self.register_buffer("scene_std", torch.ones(num_tokens, dim))
+
+    @torch.no_grad()
+    def set_scene_statistics(self, scenes: Tensor) -> None:
+        """Standardise with the per-element mean and spread of training scenes.
+
+        A spread below :data:`lifd.layers.standardize.SPREAD_FLOOR` of the mean spread is
+        raised to it.
+
+        Args:
+            scenes: (S, M, d) training scenes, S >= 2, finite.
+        """
+        if scenes.ndim != 3 or tuple(scenes.shape[1:]) != (self.num_tokens, self.dim):
+            raise ShapeError(
+                f"scenes must be (S, M, d) = (S, {self.num_tokens}, {self.dim}), "
+                f"got {tuple(scenes.shape)}"
+            )
+        mean, spread = element_statistics(scenes.to(self.scene_mean.device), "scene")
+        self.scene_mean.copy_(mean)
+        self.scene_std.copy_(spread)
+
+    def standardize(self, scene: Tensor) -> Tensor:
+        """(B, M, d) scene tokens -> ``(scene - mu) / sigma``, after checking the shape."""
+        self._check_scene(scene)
+        return (scene - self.scene_mean.to(scene.dtype)) / self.scene_std.to(scene.dtype)
 
     def forward(self, scene: Tensor, *, generator: torch.Generator | None = None) -> FocusOutput:
         """Read out a scene (see the subclasses)."""
         raise NotImplementedError
 
     def _check_scene(self, scene: Tensor) -> None:
-        if scene.ndim != 3 or scene.shape[1] == 0 or scene.shape[2] != self.dim:
+        if scene.ndim != 3 or tuple(scene.shape[1:]) != (self.num_tokens, self.dim):
             raise ShapeError(
-                f"scene tokens must be (B, M, d) with M > 0 and d = {self.dim}, "
+                f"scene tokens must be (B, M, d) = (B, {self.num_tokens}, {self.dim}), "
                 f"got {tuple(scene.shape)}"
             )
 
@@ -139,6 +186,7 @@ class SlotAttention(SceneReadout):
     Args:
         dim: token and slot width d.
         num_slots: K_s.
+        num_tokens: M, scene tokens per scene.
         iterations: L_s, attention-and-update rounds.
         eps_attn: ``eps_attn > 0`` of the weighted mean.
         mlp_hidden: hidden width of ``g_init`` and ``f_res``.
@@ -149,13 +197,14 @@ class SlotAttention(SceneReadout):
         self,
         dim: int,
         num_slots: int,
+        num_tokens: int,
         iterations: int,
         eps_attn: float,
         mlp_hidden: int,
         *,
         eval_seed: int = 0,
     ) -> None:
-        super().__init__(dim, num_slots)
+        super().__init__(dim, num_slots, num_tokens)
         if iterations <= 0 or not eps_attn > 0:
             raise InvalidInputError(
                 f"iterations ({iterations}) and eps_attn ({eps_attn}) must be positive"
@@ -177,7 +226,7 @@ class SlotAttention(SceneReadout):
         """Eq. 16 parameters ``[mu_0, log sigma_0] = g_init(c_t)``, ``c_t`` the token mean.
 
         Args:
-            scene: (B, M, d) scene tokens.
+            scene: (B, M, d) scene tokens, standardised (:meth:`standardize`).
 
         Returns:
             ``mu_0`` (B, d) and ``log sigma_0`` (B, d).
@@ -196,7 +245,7 @@ class SlotAttention(SceneReadout):
         """Eq. 16 slots ``z_k^(0) = mu_0 + sigma_0 * eps_k``.
 
         Args:
-            scene: (B, M, d) scene tokens.
+            scene: (B, M, d) scene tokens, standardised (:meth:`standardize`).
             generator: source of the training-mode noise (global RNG when None); its device
                 may differ from the scene's.
             noise: (B, K, d) or (K, d) standard-normal ``eps`` to use instead of drawing.
@@ -235,7 +284,7 @@ class SlotAttention(SceneReadout):
         """Group scene tokens into slots.
 
         Args:
-            scene: (B, M, d) completed scene tokens ``Ŝ_t``.
+            scene: (B, M, d) completed scene tokens ``Ŝ_t`` (as they come; standardised here).
             generator: source of the training-mode init noise (see :meth:`initial_slots`).
             noise: (B, K, d) or (K, d) explicit init noise, overriding the mode's choice.
 
@@ -246,6 +295,7 @@ class SlotAttention(SceneReadout):
         Raises:
             ShapeError: ``scene`` is not (B, M, d) or ``noise`` has the wrong shape.
         """
+        scene = self.standardize(scene)
         slots = self.initial_slots(scene, generator=generator, noise=noise)
         b, k, d = slots.shape
         keys, values = self.to_k(scene), self.to_v(scene)  # (B, M, d) each
@@ -265,11 +315,12 @@ class GlobalReadout(SceneReadout):
     Args:
         dim: token width d.
         num_slots: K_s; only fixes the output width ``K_s * d``, so the policy is unchanged.
+        num_tokens: M, scene tokens per scene.
         mlp_hidden: hidden width of the MLP ``d -> mlp_hidden -> K_s * d``.
     """
 
-    def __init__(self, dim: int, num_slots: int, mlp_hidden: int) -> None:
-        super().__init__(dim, num_slots)
+    def __init__(self, dim: int, num_slots: int, num_tokens: int, mlp_hidden: int) -> None:
+        super().__init__(dim, num_slots, num_tokens)
         self.mlp = Mlp(dim, mlp_hidden, self.output_dim)
 
     def forward(self, scene: Tensor, *, generator: torch.Generator | None = None) -> FocusOutput:
@@ -286,8 +337,7 @@ class GlobalReadout(SceneReadout):
         Raises:
             ShapeError: ``scene`` is not (B, M, d).
         """
-        self._check_scene(scene)
-        return FocusOutput(features=self.mlp(scene.mean(dim=1)))
+        return FocusOutput(features=self.mlp(self.standardize(scene).mean(dim=1)))
 
 
 def make_readout(config: LifdConfig) -> SceneReadout:
@@ -300,9 +350,9 @@ def make_readout(config: LifdConfig) -> SceneReadout:
         :class:`GlobalReadout` under ``ablation.no_slots``, else :class:`SlotAttention`; both
         produce ``features`` of width ``focus.num_slots * d``.
     """
-    focus = config.focus
+    focus, m = config.focus, config.teacher.num_queries
     if config.ablation.no_slots:
-        return GlobalReadout(config.d, focus.num_slots, focus.mlp_hidden)
+        return GlobalReadout(config.d, focus.num_slots, m, focus.mlp_hidden)
     return SlotAttention(
-        config.d, focus.num_slots, focus.iterations, focus.eps_attn, focus.mlp_hidden
+        config.d, focus.num_slots, m, focus.iterations, focus.eps_attn, focus.mlp_hidden
     )

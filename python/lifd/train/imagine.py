@@ -253,6 +253,7 @@ def train_imagine(
     data = TrainData(caches.frames, caches.targets, held_out=held_out, seed=config.train.seed)
     imagine = fresh_imagine(config).to(where.device).train()
     imagine.set_target_statistics(data.train_targets())
+    imagine.set_condition_statistics(data.train_lst())
     held = scored_episodes(data)
     before = evaluate_imagine(imagine, data, held) if evaluate else {}
     result = train_loop(

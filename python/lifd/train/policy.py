@@ -283,6 +283,7 @@ def train_policy(
         caches.frames, caches.targets, scene_dir, held_out=held_out, seed=config.train.seed
     )
     parts = fresh_policy(config, data.normalizer()).to(where.device).train()
+    parts.readout.set_scene_statistics(data.train_scenes())
     held = scored_episodes(data)
     before = evaluate_policy(parts, data, held)
     result = train_loop(

@@ -195,6 +195,20 @@ class TrainData:
             raise InvalidInputError("the training episodes have no step with a teacher target")
         return torch.from_numpy(np.concatenate(rows).astype(np.float32))
 
+    def train_lst(self, limit: int = 4096) -> Tensor:
+        """(S, N, d) LST of training frames: every k-th step, k the smallest with S <= ``limit``."""
+        total = int(self.lengths[self.train_episodes].sum())
+        stride = max(1, -(-total // max(limit, 1)))
+        rows = [np.asarray(self.frames.read(int(e), "lst")) for e in self.train_episodes]
+        return torch.from_numpy(np.concatenate(rows)[::stride].astype(np.float32))
+
+    def train_scenes(self) -> Tensor:
+        """(S, M, d) the cached ``Ŝ_t`` of every step of the training episodes."""
+        if self.scenes is None:
+            raise InvalidInputError("this TrainData has no scenes cache")
+        rows = [np.asarray(self.scenes.read(int(e), "scene")) for e in self.train_episodes]
+        return torch.from_numpy(np.concatenate(rows).astype(np.float32))
+
     def draw(
         self, batch: int, length: int, step: int, rank: int = 0
     ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
