@@ -340,6 +340,9 @@ def train_joint(
     views = data.view_lst(caches.views)
     teacher = fresh_teacher(config)
     parts = JointParts(teacher, fresh_imagine(config), fresh_policy(config, data.normalizer()))
+    # E is frozen, so the LST statistics hold for the whole run; the scene tokens move with the
+    # teacher, so Focus reads them unstandardised here.
+    parts.imagine.set_condition_statistics(data.train_lst())
     parts.to(where.device).train()
     held = scored_episodes(data)
 
