@@ -99,6 +99,30 @@ numbers 7/10, LST-read numbers **5/10** (random 1/10), while the trained LIFD po
 0/10 (closest approach 7.9 cm) and the probe of Ŝ at step 0 at 7.2 cm (LST 1.8, S* 1.9; mean
 predictor 8.9). So at 180 demos the view carries enough to act on; what Imagine makes of it at
 the start of an episode is what the policy lacks.
+
+December 24, later (same machine), the scale of the tokens. The LST and the teacher's tokens are
+a large per-token pattern shared by every scene plus a small part that says where things are;
+Imagine and Focus now standardise each element with training statistics
+(`lifd.imagine.model.Imagine.set_condition_statistics`,
+`lifd.focus.slots.SceneReadout.set_scene_statistics`). With 180 demos, probes of Ŝ at steps
+0 / 5 / 10 (Euclidean cm, mean predictor 8.9) went from 7.2 / 6.7 / 5.1 to 7.0 / 4.6 / 2.5, and
+with 3000 Imagine steps to 4.4 / 3.2 / 1.7; the closed-loop mean closest approach from 7.9 cm to
+5.3 (Focus standardised) and 3.7 (both), with still 0/10 (a 6000-step policy 1/10, like
+random). At the default scale: 0/10, closest approach 8.5 -> 7.4 cm. What the rollouts now show
+(traced step by step): x is right to a few millimetres, y (the policy camera's depth axis) is
+2-3 cm off, so the jaws come down on the bowl's near wall 2 cm above the grasp height, and the
+policy waits there (it closes only at the grasp height); when y is within ~2 cm it grasps,
+carries and places the block (a traced episode of seed 1987618221 succeeded under another noise
+seed than the evaluation's). Per-axis probes at step 15 (x / y cm, 180 demos, 3000 Imagine
+steps): LST 0.35 / 1.0, S* 0.42 / 0.58, Ŝ 0.89 / 1.2, Focus features 1.5 / 2.6 (8 slots:
+1.3 / 2.0): the slots are now the link that loses the block's depth. The policy also overfits
+(6000 steps: normalised training L1 0.24, held-out 1.12; 2000 steps: held-out 1.21). What did
+not lift the closed loop off 0-1/10 (10 rollouts each): 360 demos (held-out L1 1.06, closest
+approach 4.1 cm; 25 min while sharing the two cores with other runs), 6000 policy steps, hidden layers
+of 512, weight decay 0.1 or 1, the evaluation's fixed slot noise in training, 8 or 16 slots,
+four Imagine draws per frame to train on, J = 1 or w = 0 at run time, masking the arm's
+position out of the proprioception, and absolute action coding with the position masked.
+Per-element scaling of the flow's targets (instead of one scalar) changed nothing measurable.
 """
 
 from __future__ import annotations
