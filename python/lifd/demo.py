@@ -123,6 +123,11 @@ of 512, weight decay 0.1 or 1, the evaluation's fixed slot noise in training, 8 
 four Imagine draws per frame to train on, J = 1 or w = 0 at run time, masking the arm's
 position out of the proprioception, and absolute action coding with the position masked.
 Per-element scaling of the flow's targets (instead of one scalar) changed nothing measurable.
+An auxiliary linear reconstruction of the standardised Ŝ from vec(Z_t) (weight 1; not the
+paper's, whose slots learn from the policy loss alone) kept more of the block in the slots
+(Focus at step 15: 1.0 / 1.6 cm) and still 0/10 with held-out L1 1.20: the Do head, not only
+its input, is what fails to generalise from these demos. Next: a head that generalises from
+few demos (its first layer's inputs, or the actions it is asked to predict).
 """
 
 from __future__ import annotations
