@@ -118,10 +118,10 @@ steps): LST 0.35 / 1.0, S* 0.42 / 0.58, Ŝ 0.89 / 1.2, Focus features 1.5 / 2.6 
 1.3 / 2.0): the slots are now the link that loses the block's depth. The policy also overfits
 (6000 steps: normalised training L1 0.24, held-out 1.12; 2000 steps: held-out 1.21). What did
 not lift the closed loop off 0-1/10 (10 rollouts each): 360 demos (held-out L1 1.06, closest
-approach 4.1 cm; 25 min while sharing the two cores with other runs), 6000 policy steps, hidden layers
-of 512, weight decay 0.1 or 1, the evaluation's fixed slot noise in training, 8 or 16 slots,
-four Imagine draws per frame to train on, J = 1 or w = 0 at run time, masking the arm's
-position out of the proprioception, and absolute action coding with the position masked.
+approach 4.1 cm; 25 min while sharing the two cores with other runs), 6000 policy steps,
+hidden layers of 512, weight decay 0.1 or 1, the evaluation's fixed slot noise in training, 8
+or 16 slots, four Imagine draws per frame to train on, J = 1 or w = 0 at run time, masking the
+arm's position out of the proprioception, and absolute action coding with the position masked.
 Per-element scaling of the flow's targets (instead of one scalar) changed nothing measurable.
 An auxiliary linear reconstruction of the standardised Ŝ from vec(Z_t) (weight 1; not the
 paper's, whose slots learn from the policy loss alone) kept more of the block in the slots
