@@ -117,7 +117,9 @@ class SceneReadout(nn.Module):
     head over steps 0-8 was 0.58 cm per step on ``vec(S*)`` as it comes (0.57 with no scene at
     all) and 0.21 with every element standardised; with 180 demos, this standardisation in front
     of the slots brought the closed-loop policy's mean closest approach to the block from 7.9 to
-    5.3 cm (still no success in 10 rollouts).
+    5.3 cm (still no success in 10 rollouts). Stage 4 sets the statistics from the cached
+    training scenes; the Joint schedule, whose teacher moves while it trains, leaves them at
+    the identity.
 
     Attributes:
         dim: token width d.
