@@ -137,3 +137,10 @@ def test_probe_diagnostic_on_the_demo_run(run, tmp_path, capsys):
     # Two episodes in two folds: the mean predictor of each is the other one.
     gap = 100 * float(np.linalg.norm(starts[0, 0] - starts[1, 0]))
     assert data["error_cm"]["mean"]["0"][0] == pytest.approx(gap, rel=1e-6)
+    axis_gap = 100 * np.abs(starts[0, 0] - starts[1, 0])
+    assert data["axis_error_cm"]["mean"]["0"] == pytest.approx(list(axis_gap), rel=1e-6)
+    for rep in REPRESENTATIONS:
+        ax, ay = data["axis_error_cm"][rep]["5"]
+        # mean |e| lies between |(mean |ex|, mean |ey|)| (convexity) and mean |ex| + mean |ey|.
+        err = data["error_cm"][rep]["5"][0]
+        assert np.hypot(ax, ay) - 1e-9 <= err <= ax + ay + 1e-9

@@ -15,8 +15,10 @@ object's start position on the table, at chosen episode steps:
 Probe: ridge regression from the features, each standardised with the training folds' mean and
 deviation, to the objects' xy; episode-wise k-fold cross-validation (an episode is never in
 its own training fold). Score: the mean over held-out episodes and objects of the Euclidean xy
-error [cm], with its standard error over episodes. The ``mean`` row predicts the training
-folds' mean position: a representation at that level carries nothing usable.
+error [cm], with its standard error over episodes, and the mean absolute error along x and
+along y (``axis_error_cm`` in the JSON: the UR5e policy camera looks along y, so depth errors
+show there). The ``mean`` row predicts the training folds' mean position: a representation at
+that level carries nothing usable.
 
 Labels come from the simulator: each episode is reset again from its stored seed and the
 family's task bodies (`lifd.envs.ur5e.world.TaskWorld.task_bodies`) are read before the first
@@ -284,21 +286,30 @@ def probe_diagnostic(
         per_episode = np.sqrt((err.reshape(e, len(names), 2) ** 2).sum(-1)).mean(1)  # (E,)
         return float(per_episode.mean()), float(per_episode.std(ddof=1) / np.sqrt(e))
 
+    def per_axis(err: FloatArray) -> list[float]:
+        return [float(v) for v in np.abs(err.reshape(e, len(names), 2)).mean((0, 1))]
+
     table: dict[str, dict[int, tuple[float, float]]] = {}
+    axes: dict[str, dict[int, list[float]]] = {}
     for rep in ("mean", *REPRESENTATIONS):
         source = feats["lst"] if rep == "mean" else feats[rep]
-        row = {}
+        row, row_axes = {}, {}
         for t in wanted:
             if t not in source:
                 continue
             probe, mean = ridge_cv_errors(source[t], labels, folds=folds, alpha=alpha, seed=seed)
-            row[t] = score(mean if rep == "mean" else probe)
-        table[rep] = row
+            err = mean if rep == "mean" else probe
+            row[t], row_axes[t] = score(err), per_axis(err)
+        table[rep], axes[rep] = row, row_axes
+
+    def cell(rep: str, t: int) -> str:
+        if t not in table[rep]:
+            return "-"
+        (err, se), (ax, ay) = table[rep][t], axes[rep][t]
+        return f"{err:.1f} ± {se:.1f} (x {ax:.1f}, y {ay:.1f})"
+
     header = ["representation", *[f"step {t}" for t in wanted]]
-    rows: list[list[object]] = [
-        [rep, *[f"{r[t][0]:.1f} ± {r[t][1]:.1f}" if t in r else "-" for t in wanted]]
-        for rep, r in table.items()
-    ]
+    rows: list[list[object]] = [[rep, *[cell(rep, t) for t in wanted]] for rep in table]
     data = {
         "context": {
             "model": os.fspath(model_dir),
@@ -311,11 +322,13 @@ def probe_diagnostic(
         },
         "steps": wanted,
         "error_cm": {rep: {str(t): list(v) for t, v in r.items()} for rep, r in table.items()},
+        "axis_error_cm": {rep: {str(t): v for t, v in r.items()} for rep, r in axes.items()},
     }
     notes = [
         "Held-out xy error [cm] of a ridge probe of the task objects' start positions "
-        f"({', '.join(names)}), mean ± SE over episodes; `mean` predicts the training folds' "
-        "mean. A row near `mean` carries nothing a linear readout can use.",
+        f"({', '.join(names)}), mean ± SE over episodes, and in brackets the mean absolute "
+        "error along each world axis; `mean` predicts the training folds' mean. A row near "
+        "`mean` carries nothing a linear readout can use.",
     ]
     diag = write_diagnostic(Diagnostic("probe", header, rows, data, notes), out_dir)
     left = {
