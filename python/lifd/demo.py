@@ -108,12 +108,11 @@ Imagine and Focus now standardise each element with training statistics
 0 / 5 / 10 (Euclidean cm, mean predictor 8.9) went from 7.2 / 6.7 / 5.1 to 7.0 / 4.6 / 2.5, and
 with 3000 Imagine steps to 4.4 / 3.2 / 1.7; the closed-loop mean closest approach from 7.9 cm to
 5.3 (Focus standardised) and 3.7 (both), with still 0/10 (a 6000-step policy 1/10, like
-random). At the default scale: 0/10, closest approach 8.5 -> 7.4 cm. What the rollouts now show
-(traced step by step): x is right to a few millimetres, y (the policy camera's depth axis) is
-2-3 cm off, so the jaws come down on the bowl's near wall 2 cm above the grasp height, and the
-policy waits there (it closes only at the grasp height); when y is within ~2 cm it grasps,
-carries and places the block (a traced episode of seed 1987618221 succeeded under another noise
-seed than the evaluation's). Per-axis probes at step 15 (x / y cm, 180 demos, 3000 Imagine
+random). At the default scale: 0/10, closest approach 8.5 -> 7.4 cm. A rollout traced step by
+step (seed 1987618221): x right to a millimetre, y (the policy camera's depth axis) 3.3 cm off,
+so the jaws came down on the bowl's near wall 2 cm above the grasp height and the policy waited
+there (it closes only at the grasp height); under another noise seed y was 1.8 cm off and it
+grasped, carried and placed the block. Per-axis probes at step 15 (x / y cm, 180 demos, 3000 Imagine
 steps): LST 0.35 / 1.0, S* 0.42 / 0.58, Ŝ 0.89 / 1.2, Focus features 1.5 / 2.6 (8 slots:
 1.3 / 2.0): the slots are now the link that loses the block's depth. The policy also overfits
 (6000 steps: normalised training L1 0.24, held-out 1.12; 2000 steps: held-out 1.21). What did
@@ -126,8 +125,13 @@ Per-element scaling of the flow's targets (instead of one scalar) changed nothin
 An auxiliary linear reconstruction of the standardised Ŝ from vec(Z_t) (weight 1; not the
 paper's, whose slots learn from the policy loss alone) kept more of the block in the slots
 (Focus at step 15: 1.0 / 1.6 cm) and still 0/10 with held-out L1 1.20: the Do head, not only
-its input, is what fails to generalise from these demos. Next: a head that generalises from
-few demos (its first layer's inputs, or the actions it is asked to predict).
+its input, is what fails to generalise from these demos. Neither did an auxiliary head on the
+last hidden layer predicting the next five positions relative to the current TCP (action
+chunks as an auxiliary target), nor a 16-wide linear bottleneck in front of the head (0/10
+each). Over the ten evaluation episodes the TCP's offset from the block at its closest
+approach is not a bias: -7 to +8 cm in x, -5.5 to +4.8 cm in y, about what a linear readout of
+the Focus features achieves; a grasp needs about 1 cm, which the LST (0.45 / 1.0 cm at step 10)
+and the teacher (0.4 / 0.6) carry and the completion and the slots at this scale do not pass on.
 """
 
 from __future__ import annotations
