@@ -25,7 +25,10 @@ def one_thread():
 def test_staged_run_improves_teacher_imagine_and_policy(tmp_path, capsys):
     store = synthetic_demo_store(tmp_path / "demos", episodes=10, steps=12, view_every=2)
     args = ["train", "staged", "--store", str(store), "--out", str(tmp_path / "run")]
-    args += ["--steps", "60", "--look-steps", "2", "--batch-size", "8", "--window", "4"]
+    # 120 steps per stage: Focus standardises Ŝ, so the head must first learn to discount the
+    # noise of a barely trained Imagine; after 60 steps its held-out L1 was still above its start
+    # (0.81 vs 0.77), after 120 it is 0.68.
+    args += ["--steps", "120", "--look-steps", "2", "--batch-size", "8", "--window", "4"]
     args += ["--language", "hashed", "--quiet", "--preset", "tiny"]
     for item in SMALL_OVERRIDES:
         args += ["--set", item]
