@@ -37,8 +37,8 @@ The LST are a large per-token pattern every frame shares plus a small part that 
 things are, and a linear probe reads the block's place only after this standardisation. Measured
 on OM (180 demos, 1000 Imagine steps, December 2026), ridge probes of the task objects' start
 positions from ``Ŝ_t`` at episode steps 5 / 10 (Euclidean cm; the mean predictor errs 8.9):
-7.3 / 5.3 before, 4.6 / 2.5 with it, and the closed-loop policy's mean closest approach to the
-block fell from 5.3 to 3.7 cm.
+6.7 / 5.1 before, 4.6 / 2.5 with it (J = 4, w = 1.5), and the closed-loop policy's mean
+closest approach to the block fell from 5.3 to 3.7 cm.
 """
 
 from __future__ import annotations
