@@ -132,6 +132,9 @@ each). Over the ten evaluation episodes the TCP's offset from the block at its c
 approach is not a bias: -7 to +8 cm in x, -5.5 to +4.8 cm in y, about what a linear readout of
 the Focus features achieves; a grasp needs about 1 cm, which the LST (0.45 / 1.0 cm at step 10)
 and the teacher (0.4 / 0.6) carry and the completion and the slots at this scale do not pass on.
+With 8000 Imagine steps (180 demos) the completion nearly does (Ŝ at step 10: 0.73 / 1.01 cm,
+at step 0: 2.3 / 2.3) while the Focus features stay at 1.6 / 2.2 and the policy at 0/10
+(closest approach 6.4 cm): the slots and the head are the links left.
 """
 
 from __future__ import annotations
