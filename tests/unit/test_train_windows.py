@@ -87,6 +87,7 @@ def test_training_lst_for_the_condition_statistics(world):
     thinned = data.train_lst(limit=10)  # every 3rd of 28 frames
     assert thinned.shape[0] == 10
     assert torch.equal(thinned, torch.from_numpy(every[::3]))
+    assert torch.equal(data.train_lst(limit=1), torch.from_numpy(every[:1]))
     with pytest.raises(InvalidInputError, match="scenes cache"):
         data.train_scenes()
 

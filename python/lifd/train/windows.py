@@ -197,16 +197,23 @@ class TrainData:
 
     def train_lst(self, limit: int = 4096) -> Tensor:
         """(S, N, d) LST of training frames: every k-th step, k the smallest with S <= ``limit``."""
-        total = int(self.lengths[self.train_episodes].sum())
-        stride = max(1, -(-total // max(limit, 1)))
-        rows = [np.asarray(self.frames.read(int(e), "lst")) for e in self.train_episodes]
-        return torch.from_numpy(np.concatenate(rows)[::stride].astype(np.float32))
+        return self._every_kth(self.frames, "lst", limit)
 
-    def train_scenes(self) -> Tensor:
-        """(S, M, d) the cached ``Ŝ_t`` of every step of the training episodes."""
+    def train_scenes(self, limit: int = 4096) -> Tensor:
+        """(S, M, d) cached ``Ŝ_t`` of training frames, thinned as :meth:`train_lst`."""
         if self.scenes is None:
             raise InvalidInputError("this TrainData has no scenes cache")
-        rows = [np.asarray(self.scenes.read(int(e), "scene")) for e in self.train_episodes]
+        return self._every_kth(self.scenes, "scene", limit)
+
+    def _every_kth(self, store: EpisodeStore, field: str, limit: int) -> Tensor:
+        # Frames of the training episodes counted in order; keep those at multiples of k, read
+        # one episode at a time so that only the kept rows are held.
+        stride = max(1, -(-int(self.lengths[self.train_episodes].sum()) // max(limit, 1)))
+        rows, offset = [], 0
+        for e in self.train_episodes:
+            first = -offset % stride
+            rows.append(np.asarray(store.read(int(e), field))[first::stride])
+            offset += int(self.lengths[e])
         return torch.from_numpy(np.concatenate(rows).astype(np.float32))
 
     def draw(
