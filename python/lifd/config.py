@@ -517,9 +517,15 @@ class PolicyConfig(ConfigSection):
     action_coding: Literal["absolute", "tcp_relative"] = "absolute"
     tcp_index: int = 6
     gripper_levels: tuple[float, ...] = ()
+    # Action chunking (ours; lifd.do.policy): the head predicts the next `chunk` actions of
+    # every step (all in the coding of the step's own proprioception), eq. 8's L1 covers them
+    # all, and the stateful policy executes the average of every prediction made for the
+    # current step (temporal ensembling). 1 is eq. 7 as written: one action per step.
+    chunk: int = 1
 
     def _validate(self) -> None:
         self._require(len(self.hidden_sizes) > 0, "hidden_sizes", "must not be empty")
+        self._positive("chunk")
         self._require(all(h > 0 for h in self.hidden_sizes), "hidden_sizes", "must all be > 0")
         self._positive("action_dim", "language_dim")
         self._non_negative("proprio_dim", "lambda_tv")

@@ -185,8 +185,24 @@ class LifdModel(nn.Module):
             robot units) and the Focus output (features (B, K·d); slots (B, K, d) and the last
             slot attention (B, K, M), both None under ``no_slots``).
         """
+        chunk, focus = self.act_chunk_from_scene(scene, proprio, language, generator=generator)
+        return chunk[:, 0], focus
+
+    def act_chunk_from_scene(
+        self,
+        scene: Tensor,
+        proprio: Tensor,
+        language: Tensor,
+        *,
+        generator: torch.Generator | None = None,
+    ) -> tuple[Tensor, FocusOutput]:
+        """:meth:`act_from_scene` with the whole chunk: (B, C, A) *normalised* actions.
+
+        The step's action and the next C - 1 (``policy.chunk``), all coded against this step's
+        proprioception (`lifd.do.policy`); C = 1 gives :meth:`act_from_scene`'s action.
+        """
         focus = self.readout(scene, generator=generator)
-        out = self.head(focus.features, proprio, language)
+        out = self.head.chunk(focus.features, proprio, language)
         return self.head.actions(out, self.action_mean, self.action_std), focus
 
     # ------------------------------------------------------------------------------------------

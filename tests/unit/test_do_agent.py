@@ -283,3 +283,63 @@ def test_ablation_settings_in_the_policy() -> None:
     assert no_cfg.cfg_weight == 0.0
     with pytest.raises(InvalidInputError, match="no_cfg"):
         no_cfg.cfg_weight = 1.0
+
+
+def test_chunks_are_temporally_ensembled_in_robot_units(monkeypatch: pytest.MonkeyPatch) -> None:
+    model = tiny_model(("policy.chunk=3", "policy.action_coding=tcp_relative"))
+    policy = make_policy(model)
+    a = model.config.policy.action_dim
+    calls: list[int] = []
+
+    def fake_chunk(scene, proprio, language, **_):
+        # Call n predicts, for its step + k, position (10 n + k) relative to the TCP, grip 0.
+        n = len(calls)
+        calls.append(n)
+        chunk = torch.zeros(1, 3, a)
+        chunk[0, :, 0] = torch.tensor([10.0 * n + k for k in range(3)])
+        return chunk, model.readout(scene)
+
+    monkeypatch.setattr(model, "act_chunk_from_scene", fake_chunk)
+    policy.ensemble_decay = 0.5
+    tcp = model.config.policy.tcp_index
+    seen = []
+    for step in range(4):
+        obs = observation(step)
+        obs["proprio"] = np.zeros(13, np.float32)
+        obs["proprio"][tcp] = 100.0 * step  # the TCP moves: plans stay in robot units
+        seen.append(float(policy.act(obs)[0]))
+    # Step s: the plan of call s - i holds (10 (s - i) + i) relative to the TCP of step s - i.
+    for s, got in enumerate(seen):
+        ages = range(min(s, 2) + 1)
+        preds = [10.0 * (s - i) + i + 100.0 * (s - i) for i in ages]
+        weights = [np.exp(-0.5 * i) for i in ages]
+        assert got == pytest.approx(np.dot(weights, preds) / sum(weights), rel=1e-5)
+    policy.reset()
+    obs = observation(0)
+    obs["proprio"] = np.zeros(13, np.float32)
+    assert float(policy.act(obs)[0]) == pytest.approx(40.0)  # call 4, no older plans
+    with pytest.raises(InvalidInputError, match="ensemble_decay"):
+        policy.ensemble_decay = float("nan")
+
+
+def test_chunked_gripper_takes_the_level_nearest_the_weighted_mean(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    model = tiny_model(("policy.chunk=3", "policy.gripper_levels=[0.0, 0.6]"))
+    model.set_normalization(action_mean=torch.zeros(7), action_std=torch.ones(7))
+    policy = make_policy(model)
+    plans = [[0.6, 0.6, 0.6], [0.6, 0.6, 0.6], [0.0, 0.0, 0.0]]
+    grips = iter(plans * 2)
+
+    def fake_chunk(scene, proprio, language, **_):
+        chunk = torch.zeros(1, 3, 7)
+        chunk[0, :, -1] = torch.tensor(next(grips))
+        return chunk, model.readout(scene)
+
+    monkeypatch.setattr(model, "act_chunk_from_scene", fake_chunk)
+    # At step 2 two older plans say open and the newest says closed.
+    policy.ensemble_decay = 0.0
+    assert [float(policy.act(observation(i))[-1]) for i in range(3)][-1] == pytest.approx(0.6)
+    policy.reset()
+    policy.ensemble_decay = 5.0  # the newest prediction dominates
+    assert [float(policy.act(observation(i))[-1]) for i in range(3)][-1] == pytest.approx(0.0)

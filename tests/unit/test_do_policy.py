@@ -6,7 +6,13 @@ import pytest
 import torch
 
 from lifd.config import preset
-from lifd.do.policy import PolicyHead, gripper_classes, make_policy_head, policy_loss
+from lifd.do.policy import (
+    PolicyHead,
+    chunk_loss,
+    gripper_classes,
+    make_policy_head,
+    policy_loss,
+)
 from lifd.errors import InvalidDtypeError, InvalidInputError, ShapeError
 
 CFG = preset("tiny")
@@ -222,3 +228,59 @@ def test_loss_with_levels_rejects_bad_indices():
         policy_loss(pred, target, lambda_tv=0.0, gripper=torch.zeros(2, 2, dtype=torch.int64))
     with pytest.raises(ShapeError, match="target"):
         policy_loss(pred, target, lambda_tv=0.0)  # scores but no level indices
+
+
+def chunk_head(chunk, levels=()):
+    from dataclasses import replace
+
+    return PolicyHead(replace(CFG.policy, chunk=chunk, gripper_levels=levels), F)
+
+
+def test_chunk_head_predicts_c_actions_and_forward_is_the_first():
+    head = chunk_head(4, LEVELS)
+    h = A - 1 + len(LEVELS)
+    assert head.mlp[-1].out_features == 4 * h
+    x = inputs(2, 5)
+    out = head.chunk(*x)
+    assert out.shape == (2, 5, 4, h)
+    torch.testing.assert_close(head(*x), out[:, :, 0])
+    assert head.actions(out, torch.zeros(A), torch.ones(A)).shape == (2, 5, 4, A)
+    assert make_policy_head(CFG).chunk(*x).shape == (2, 5, 1, A)
+
+
+def test_chunk_loss_covers_every_demonstrated_position_and_smooths_first_actions():
+    g = torch.Generator().manual_seed(5)
+    k = len(LEVELS)
+    pred = torch.randn(2, 4, 3, A - 1 + k, generator=g)
+    target = torch.randn(2, 4, 3, A, generator=g)
+    classes = torch.randint(0, k, (2, 4, 3), generator=g)
+    valid = torch.ones(2, 4, 3, dtype=torch.bool)
+    valid[0, 3, 1:] = False  # the episode ends at step 3 of window 0
+    valid[0, 2, 2] = False
+    valid[1, 0] = False  # a padded step
+    loss = chunk_loss(pred, target, lambda_tv=0.5, valid=valid, gripper=classes)
+    cont = pred[..., : A - 1]
+    l1 = (cont - target[..., : A - 1]).abs().sum(-1)[valid].mean()
+    ce = (
+        torch.nn.functional.cross_entropy(
+            pred[..., A - 1 :].reshape(-1, k), classes.reshape(-1), reduction="none"
+        )
+        .view(2, 4, 3)[valid]
+        .mean()
+    )
+    first = cont[:, :, 0]
+    pairs = valid[:, 1:, 0] & valid[:, :-1, 0]
+    tv = (first[:, 1:] - first[:, :-1]).square().sum(-1)[pairs].mean()
+    torch.testing.assert_close(loss.l1, l1)
+    torch.testing.assert_close(loss.gripper, ce)
+    torch.testing.assert_close(loss.smoothness, tv)
+    torch.testing.assert_close(loss.total, l1 + ce + 0.5 * tv)
+    # One position per step is eq. 8 itself.
+    plain_pred = torch.randn(2, 4, 1, A, generator=g)
+    plain = chunk_loss(plain_pred, target[:, :, :1], lambda_tv=0.5, valid=valid[:, :, :1])
+    ref = policy_loss(plain_pred[:, :, 0], target[:, :, 0], lambda_tv=0.5, valid=valid[:, :, 0])
+    torch.testing.assert_close(plain.total, ref.total)
+    with pytest.raises(ShapeError, match="valid"):
+        chunk_loss(pred, target, lambda_tv=0.0, valid=valid[:, :, :2], gripper=classes)
+    with pytest.raises(ShapeError, match="predicted"):
+        chunk_loss(pred[:, :, 0], target[:, :, 0], lambda_tv=0.0, valid=valid[:, :, 0])

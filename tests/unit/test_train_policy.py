@@ -37,6 +37,8 @@ def _batch(cfg, action):
         start=torch.zeros(b, dtype=torch.long),
         view_row=torch.full((b, t), -1),
         scene=torch.randn(b, t, cfg.teacher.num_queries, cfg.d),
+        future=action[:, :, None],
+        future_valid=~zeros[:, :, None],
     )
 
 

@@ -172,3 +172,42 @@ def test_short_episodes_give_padded_windows_and_normalizer_centres_actions(world
     acts = norm.action(whole.action[whole.valid])
     assert torch.allclose(acts.mean(0), torch.zeros(acts.shape[1]), atol=1e-4)
     assert torch.allclose(norm.unaction(acts), whole.action[whole.valid], atol=1e-5)
+
+
+def test_chunk_targets_are_later_actions_rebased_onto_the_steps_own_tcp(world):
+    caches = world[3]
+    frames = EpisodeStore.open(caches.frames / "store")
+    c, tcp = 3, 6
+    data = TrainData(caches.frames, held_out=0.2, seed=0, chunk=c, tcp_index=tcp)
+    episode = int(data.train_episodes[0])
+    act = torch.from_numpy(np.array(frames.read(episode, "action")))  # (7, A), coded relative
+    prop = torch.from_numpy(np.array(frames.read(episode, "proprio")))
+    batch = data.gather(np.array([episode]), np.array([3]), 4)  # steps 3..6, and 7 is padding
+    assert batch.future is not None
+    assert batch.future_valid is not None
+    assert batch.future.shape == (1, 4, c, act.shape[1])
+    for i, t in enumerate(range(3, 7)):
+        for k in range(c):
+            reached = t + k < 7
+            assert bool(batch.future_valid[0, i, k]) == reached
+            if not reached:
+                assert not batch.future[0, i, k].any()
+                continue
+            # The same absolute target, expressed against the TCP of step t.
+            expect = act[t + k].clone()
+            expect[:3] += prop[t + k, tcp : tcp + 3] - prop[t, tcp : tcp + 3]
+            assert torch.allclose(batch.future[0, i, k], expect, atol=1e-6)
+    assert torch.equal(batch.future[:, :, 0], batch.action * batch.valid[..., None])
+    # Without a TCP index the later actions come as stored; C = 1 is the action itself.
+    plain = TrainData(caches.frames, held_out=0.2, seed=0, chunk=c).gather(
+        np.array([episode]), np.array([0]), 2
+    )
+    assert plain.future is not None
+    assert torch.equal(plain.future[0, 1], act[1:4])
+    one = TrainData(caches.frames, held_out=0.2, seed=0).sample(2, 4, step=0)
+    assert one.future is not None
+    assert one.future_valid is not None
+    assert torch.equal(one.future[:, :, 0], one.action)
+    assert torch.equal(one.future_valid[:, :, 0], one.valid)
+    with pytest.raises(InvalidInputError, match="chunk"):
+        TrainData(caches.frames, chunk=0)

@@ -157,6 +157,11 @@ class ActionCoding:
         a = self._check(coded, self.action_dim, "action")
         if self.relative:
             a[..., :3] += p[..., self.tcp]
+        return self.snap(a)
+
+    def snap(self, action: npt.ArrayLike) -> FloatArray:
+        """(..., A) environment actions with the gripper snapped to the nearest level (a copy)."""
+        a = np.array(action, dtype=np.float32)
         if self.levels.size:
             nearest = np.argmin(np.abs(a[..., -1:] - self.levels), axis=-1)
             a[..., -1] = self.levels[nearest]

@@ -23,6 +23,12 @@ Our readings, where the brief leaves room:
   Embeddings are cached per string (by :class:`lifd.do.language.LanguageEncoder` and here).
 - A non-finite action raises :class:`lifd.errors.NonFiniteError` and leaves the memory as it
   was before the call: the caller must hold the robot, and may retry or reset.
+- With action chunks (``policy.chunk`` = C > 1) every call predicts C actions from its own
+  step on, in robot units; the action returned is the weighted mean of every prediction made
+  for the current step by this call and the C - 1 before it (ACT's temporal ensembling), with
+  weight ``exp(-ensemble_decay * i)`` for the i-th newest prediction (i = 0: this call's); the
+  gripper takes the level nearest the weighted mean. :meth:`reset` forgets the predictions,
+  :meth:`zero_memory` does not.
 """
 
 from __future__ import annotations
@@ -45,7 +51,10 @@ from lifd.do.language import LanguageEncoder
 from lifd.errors import InvalidDtypeError, InvalidInputError, NonFiniteError, ShapeError
 from lifd.model import LifdModel
 
-__all__ = ["LifdPolicy", "PolicyDiagnostics", "Sampler"]
+__all__ = ["ENSEMBLE_DECAY", "LifdPolicy", "PolicyDiagnostics", "Sampler"]
+
+ENSEMBLE_DECAY = 0.01
+"""Default :attr:`LifdPolicy.ensemble_decay` (ACT's temporal-ensembling constant)."""
 
 Sampler = Literal["fast", "naive"]
 """Which Imagine sampler :meth:`LifdPolicy.act` runs: ``Imagine.sample`` or the reference
@@ -117,6 +126,8 @@ class LifdPolicy:
         self._memory: Tensor | None = None
         self._diagnostics: PolicyDiagnostics | None = None
         self._step = 0
+        self._plans: list[NDArray[np.float32]] = []  # (C, A) robot units, oldest first
+        self._decay = ENSEMBLE_DECAY
         self.reset(instruction)
 
     # ------------------------------------------------------------------------------------------
@@ -143,6 +154,22 @@ class LifdPolicy:
     @cfg_weight.setter
     def cfg_weight(self, value: float | None) -> None:
         self._cfg_weight = self._check_cfg_weight(value)
+
+    @property
+    def ensemble_decay(self) -> float:
+        """How fast older chunk predictions lose weight (a finite float; 0 weighs all equally).
+
+        Only matters with ``policy.chunk`` > 1 (module doc).
+        """
+        return self._decay
+
+    @ensemble_decay.setter
+    def ensemble_decay(self, value: float) -> None:
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)):
+            raise InvalidInputError(f"ensemble_decay must be a number, got {value!r}")
+        if not math.isfinite(float(value)):
+            raise InvalidInputError(f"ensemble_decay must be finite, got {value!r}")
+        self._decay = float(value)
 
     @property
     def instruction(self) -> str | None:
@@ -178,6 +205,7 @@ class LifdPolicy:
         self._memory = None
         self._diagnostics = None
         self._step = 0
+        self._plans = []
         if self._seed is None:
             self._generator = None
         else:
@@ -239,14 +267,19 @@ class LifdPolicy:
             memory, context = model.imagine.step(lst, self._memory)
             sample = model.imagine.sample if self.sampler == "fast" else model.imagine.sample_naive
             scene = sample(context, self._steps, self._cfg_weight, generator=self._generator)
-            action, focus = model.act_from_scene(scene, model.normalize_proprio(proprio), language)
-            action = model.denormalize_action(action)[0]  # (A,)
-        if not bool(torch.isfinite(action).all()):
+            chunk, focus = model.act_chunk_from_scene(
+                scene, model.normalize_proprio(proprio), language
+            )
+            chunk = model.denormalize_action(chunk)[0]  # (C, A)
+        if not bool(torch.isfinite(chunk).all()):
             raise NonFiniteError(
-                f"the policy produced a non-finite action {action.tolist()}; hold the robot "
+                f"the policy produced a non-finite action {chunk[0].tolist()}; hold the robot "
                 "(the memory was left at its previous state)"
             )
-        decoded = self.coding.decode(raw[0].cpu().numpy(), action.cpu().numpy())
+        here = raw.cpu().numpy().repeat(chunk.shape[0], axis=0)  # (C, P)
+        plan = self.coding.decode(here, chunk.cpu().numpy())  # (C, A) robot units
+        self._plans = [*self._plans[-(plan.shape[0] - 1) :], plan] if plan.shape[0] > 1 else [plan]
+        decoded = self._ensemble()
         self._memory = memory
         self._step += 1
         self._diagnostics = PolicyDiagnostics(
@@ -258,6 +291,16 @@ class LifdPolicy:
         return decoded
 
     # ------------------------------------------------------------------------------------------
+
+    def _ensemble(self) -> NDArray[np.float32]:
+        """(A,) the weighted mean of the held plans' predictions for the current step."""
+        newest = len(self._plans) - 1
+        # The plan made i calls ago predicted the current step at its position i.
+        rows = np.stack([plan[newest - j] for j, plan in enumerate(self._plans)])  # oldest first
+        age = np.arange(newest, -1, -1, dtype=np.float64)
+        weight = np.exp(-self._decay * age)
+        mean = (weight[:, None] * rows).sum(axis=0) / weight.sum()
+        return self.coding.snap(mean.astype(np.float32))
 
     def _image(self, rgb: object) -> Tensor:
         array = np.asarray(rgb)

@@ -27,6 +27,13 @@ Our readings, where the paper leaves room:
   OM with the true object poses as the policy's input (60 demos, December 2026): the L1 head's
   gripper output at the demos' own grasp steps stayed at 0.6 (open is 0.647) and 0/20 episodes
   succeeded; with the cross-entropy head, 13/20 did.
+- Action chunks (``policy.chunk`` = C > 1; ours, after ACT and Diffusion Policy, which predict
+  several future actions per observation): the last layer outputs C actions, the step's own
+  and the next C - 1, each coded against the step's own proprioception (with ``tcp_relative``:
+  positions relative to the TCP of the step that predicts them). :meth:`PolicyHead.forward`
+  gives the first, as eq. 7; :meth:`PolicyHead.chunk` all C; :func:`chunk_loss` is eq. 8 with
+  its L1 (and the gripper term) over every predicted action that has a demonstrated one, and
+  its smoothness term on the first actions, as with C = 1.
 """
 
 from __future__ import annotations
@@ -40,15 +47,23 @@ from torch import Tensor, nn
 from lifd.config import LifdConfig, PolicyConfig
 from lifd.errors import InvalidDtypeError, InvalidInputError, ShapeError
 
-__all__ = ["PolicyHead", "PolicyLoss", "gripper_classes", "make_policy_head", "policy_loss"]
+__all__ = [
+    "PolicyHead",
+    "PolicyLoss",
+    "chunk_loss",
+    "gripper_classes",
+    "make_policy_head",
+    "policy_loss",
+]
 
 
 class PolicyHead(nn.Module):
-    """``pi_psi``: an MLP from ``[vec(Z_t); P_t; e_L]`` to an action (eq. 7).
+    """``pi_psi``: an MLP from ``[vec(Z_t); P_t; e_L]`` to an action (eq. 7), or C of them.
 
     The output (``forward``) is the head's raw output, H = A wide, or A - 1 + K with K gripper
     levels (the continuous components, then one score per level); :meth:`actions` turns it into
-    (normalised) actions.
+    (normalised) actions. With ``chunk`` = C > 1 the last layer is C times as wide and
+    :meth:`chunk` gives all C raw outputs; ``forward`` the first of them.
 
     Args:
         config: hidden sizes, the proprioception, language and action widths, gripper levels.
@@ -64,6 +79,7 @@ class PolicyHead(nn.Module):
         self.input_dim = feature_dim + config.proprio_dim + config.language_dim
         self.num_levels = len(config.gripper_levels)
         self.output_dim = config.action_dim + max(self.num_levels - 1, 0)
+        self.num_chunk = config.chunk
         self.levels: Tensor
         self.register_buffer(
             "levels", torch.tensor(config.gripper_levels, dtype=torch.float32), persistent=False
@@ -73,11 +89,15 @@ class PolicyHead(nn.Module):
         for hidden in config.hidden_sizes:
             layers += [nn.Linear(width, hidden), nn.GELU()]
             width = hidden
-        layers.append(nn.Linear(width, self.output_dim))
+        layers.append(nn.Linear(width, self.num_chunk * self.output_dim))
         self.mlp = nn.Sequential(*layers)
 
     def forward(self, features: Tensor, proprio: Tensor, language: Tensor) -> Tensor:
-        """Predict actions.
+        """Predict actions: (..., H), the first of :meth:`chunk`'s C (the only one with C = 1)."""
+        return self.chunk(features, proprio, language)[..., 0, :]
+
+    def chunk(self, features: Tensor, proprio: Tensor, language: Tensor) -> Tensor:
+        """Predict the step's action and the next C - 1.
 
         The three inputs share their leading dimensions (``(B,)`` for single steps, ``(B, T)``
         for windows); expand a per-episode ``e_L`` over T before calling.
@@ -88,8 +108,9 @@ class PolicyHead(nn.Module):
             language: (..., L) instruction embedding ``e_L``.
 
         Returns:
-            (..., H) the raw output: predicted actions ``Â_t`` (H = A) or, with gripper
-            levels, the continuous components and the K level scores (H = A - 1 + K).
+            (..., C, H) the raw output: predicted actions ``Â_t`` (H = A) or, with gripper
+            levels, the continuous components and the K level scores (H = A - 1 + K), for the
+            step and the C - 1 after it, coded against this step's proprioception.
 
         Raises:
             ShapeError: a last dimension differs from the configured width, or the leading
@@ -108,7 +129,7 @@ class PolicyHead(nn.Module):
                     f"{tuple(lead)}, got {tuple(x.shape)}"
                 )
         out: Tensor = self.mlp(torch.cat((features, proprio, language), dim=-1))
-        return out
+        return out.reshape(*out.shape[:-1], self.num_chunk, self.output_dim)
 
     def actions(self, out: Tensor, action_mean: Tensor, action_std: Tensor) -> Tensor:
         """Normalised actions from the raw output: the best-scored gripper level, normalised.
@@ -248,6 +269,65 @@ def policy_loss(
     smoothness = _masked_mean(step_tv, mask[:, 1:] & mask[:, :-1])
     return PolicyLoss(
         total=l1 + grip + lambda_tv * smoothness, l1=l1, smoothness=smoothness, gripper=grip
+    )
+
+
+def chunk_loss(
+    predicted: Tensor,
+    target: Tensor,
+    *,
+    lambda_tv: float,
+    valid: Tensor,
+    gripper: Tensor | None = None,
+) -> PolicyLoss:
+    """Eq. 8 over action chunks: L1 (and gripper) terms on every demonstrated action of a chunk.
+
+    The L1 and gripper terms are :func:`policy_loss`'s over all (step, chunk position) pairs
+    that ``valid`` marks; the smoothness term is its term on the first action of each chunk
+    (consecutive steps' own actions). With C = 1 this is :func:`policy_loss` exactly.
+
+    Args:
+        predicted: (B, T, C, H) raw head output (:meth:`PolicyHead.chunk`).
+        target: (B, T, C, A) demonstrated actions of each step and the C - 1 after it, coded
+            against the step's proprioception.
+        lambda_tv: the smoothness weight (>= 0).
+        valid: (B, T, C) bool: the step is valid and the episode reaches the chunk position.
+            The first position must be the step's own validity.
+        gripper: optional (B, T, C) int64 demonstrated level indices.
+
+    Returns:
+        The total and its terms, as :class:`PolicyLoss`.
+
+    Raises:
+        ShapeError: the leading (B, T, C) dimensions differ between the arguments.
+    """
+    if predicted.ndim != 4:
+        raise ShapeError(f"predicted must be (B, T, C, H), got {tuple(predicted.shape)}")
+    lead = predicted.shape[:3]
+    for name, x in (("target", target), ("valid", valid), ("gripper", gripper)):
+        if x is not None and tuple(x.shape[:3]) != tuple(lead):
+            raise ShapeError(
+                f"{name} must lead with (B, T, C) = {tuple(lead)}, got {tuple(x.shape)}"
+            )
+    every = policy_loss(
+        predicted.flatten(1, 2),
+        target.flatten(1, 2),
+        lambda_tv=0.0,
+        valid=valid.flatten(1, 2),
+        gripper=None if gripper is None else gripper.flatten(1, 2),
+    )
+    first = policy_loss(
+        predicted[:, :, 0],
+        target[:, :, 0],
+        lambda_tv=lambda_tv,
+        valid=valid[:, :, 0],
+        gripper=None if gripper is None else gripper[:, :, 0],
+    )
+    return PolicyLoss(
+        total=every.l1 + every.gripper + lambda_tv * first.smoothness,
+        l1=every.l1,
+        smoothness=first.smoothness,
+        gripper=every.gripper,
     )
 
 

@@ -42,7 +42,7 @@ from torch import Tensor, nn
 
 from lifd.config import LifdConfig
 from lifd.config import save as save_config
-from lifd.do.policy import policy_loss
+from lifd.do.policy import chunk_loss
 from lifd.errors import InvalidInputError
 from lifd.imagine.flow import FILM_ONLY_U
 from lifd.imagine.model import Imagine, ImagineContext
@@ -61,7 +61,7 @@ from lifd.train.parts import (
     scored_episodes,
     setup_run,
 )
-from lifd.train.policy import PolicyParts, evaluate_policy, fresh_policy
+from lifd.train.policy import PolicyParts, chunking, evaluate_policy, fresh_policy
 from lifd.train.teacher import evaluate_teacher
 from lifd.train.windows import TrainData, WindowBatch
 
@@ -148,13 +148,16 @@ class JointObjective(nn.Module):
                 count += n
             scenes.append(_one_step_scene(imagine, ctx, generator))
         rf = rf / max(count, 1)
-        pred = policy.predict(torch.stack(scenes, dim=1), win.proprio, win.language, generator)
-        act = policy_loss(
+        scene = torch.stack(scenes, dim=1)
+        pred = policy.predict_chunk(scene, win.proprio, win.language, generator)
+        assert win.future is not None
+        assert win.future_valid is not None
+        act = chunk_loss(
             pred,
-            policy.normalizer.action(win.action),
+            policy.normalizer.action(win.future),
             lambda_tv=self.lambda_tv,
-            valid=win.valid,
-            gripper=policy.gripper(win.action),
+            valid=win.future_valid,
+            gripper=policy.gripper(win.future),
         )
         total = distill + rf + act.total
         return total, {
@@ -336,7 +339,7 @@ def train_joint(
     )
     where, out, caches, encoder = run.where, run.out, run.caches, run.encoder
     steps, batch_size, window = run.steps, run.batch_size, run.window
-    data = TrainData(caches.frames, held_out=held_out, seed=config.train.seed)
+    data = TrainData(caches.frames, held_out=held_out, seed=config.train.seed, **chunking(config))
     views = data.view_lst(caches.views)
     teacher = fresh_teacher(config)
     parts = JointParts(teacher, fresh_imagine(config), fresh_policy(config, data.normalizer()))

@@ -35,7 +35,13 @@ from torch import Tensor, nn
 
 from lifd.config import LifdConfig
 from lifd.config import save as save_config
-from lifd.do.policy import PolicyHead, gripper_classes, make_policy_head, policy_loss
+from lifd.do.policy import (
+    PolicyHead,
+    chunk_loss,
+    gripper_classes,
+    make_policy_head,
+    policy_loss,
+)
 from lifd.focus.slots import SceneReadout, make_readout
 from lifd.train.cache import build_scenes, module_fingerprint
 from lifd.train.checkpoint import save_tensors_atomic
@@ -114,10 +120,20 @@ class PolicyParts(nn.Module):
             (B, T, H) the head's raw output (normalised actions, H = A; with gripper levels the
             continuous components and the level scores: :meth:`actions`).
         """
+        return self.predict_chunk(scene, proprio, language, generator)[:, :, 0]
+
+    def predict_chunk(
+        self,
+        scene: Tensor,
+        proprio: Tensor,
+        language: Tensor,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """(B, T, C, H) raw head output of each step's chunk (:meth:`predict`'s arguments)."""
         b, t = scene.shape[:2]
         focus = self.readout(scene.flatten(0, 1), generator=generator)
         features = focus.features.reshape(b, t, -1)
-        out: Tensor = self.head(features, self.normalizer.proprio(proprio), language)
+        out: Tensor = self.head.chunk(features, self.normalizer.proprio(proprio), language)
         return out
 
     def actions(self, out: Tensor) -> Tensor:
@@ -125,8 +141,15 @@ class PolicyParts(nn.Module):
         return self.head.actions(out, self.action_mean, self.action_std)
 
     def gripper(self, action: Tensor) -> Tensor | None:
-        """(B, T) level indices of raw demo actions (B, T, A); None without gripper levels."""
+        """(...) level indices of raw demo actions (..., A); None without gripper levels."""
         return gripper_classes(action, self.head.levels) if self.head.num_levels else None
+
+
+def chunking(config: LifdConfig) -> dict[str, Any]:
+    """``TrainData``'s ``chunk`` and ``tcp_index`` arguments for a policy config."""
+    relative = config.policy.action_coding == "tcp_relative"
+    tcp_index = config.policy.tcp_index if relative else None
+    return {"chunk": config.policy.chunk, "tcp_index": tcp_index}
 
 
 def fresh_policy(config: LifdConfig, norm: Normalizer) -> PolicyParts:
@@ -148,14 +171,15 @@ class PolicyObjective(nn.Module):
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """``(total, {"l1", "smooth"})`` of one batch of windows."""
         assert batch.scene is not None
-        pred = self.parts.predict(batch.scene, batch.proprio, batch.language, generator)
-        target = self.parts.normalizer.action(batch.action)
-        loss = policy_loss(
+        assert batch.future is not None
+        assert batch.future_valid is not None
+        pred = self.parts.predict_chunk(batch.scene, batch.proprio, batch.language, generator)
+        loss = chunk_loss(
             pred,
-            target,
+            self.parts.normalizer.action(batch.future),
             lambda_tv=self.lambda_tv,
-            valid=batch.valid,
-            gripper=self.parts.gripper(batch.action),
+            valid=batch.future_valid,
+            gripper=self.parts.gripper(batch.future),
         )
         return loss.total, {"l1": loss.l1, "smooth": loss.smoothness, "gripper": loss.gripper}
 
@@ -280,7 +304,12 @@ def train_policy(
         where.barrier()
         scene_dir = scenes()
     data = TrainData(
-        caches.frames, caches.targets, scene_dir, held_out=held_out, seed=config.train.seed
+        caches.frames,
+        caches.targets,
+        scene_dir,
+        held_out=held_out,
+        seed=config.train.seed,
+        **chunking(config),
     )
     parts = fresh_policy(config, data.normalizer()).to(where.device).train()
     parts.readout.set_scene_statistics(data.train_scenes())

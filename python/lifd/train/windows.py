@@ -56,6 +56,10 @@ class WindowBatch:
         target: (B, T, M, d) ``S*_t`` (zeros where ``target_mask`` is false), or None.
         target_mask: (B, T) bool, true on valid steps with a teacher target, or None.
         scene: (B, T, M, d) cached ``Ŝ_t``, or None.
+        future: (B, T, C, A) each step's action and the C - 1 after it (C = ``TrainData``'s
+            ``chunk``), positions rebased onto the step's TCP when the data has a
+            ``tcp_index``; zeros where ``future_valid`` is false. C = 1: ``action[:, :, None]``.
+        future_valid: (B, T, C) bool: the step is valid and its episode reaches ``t + k``.
     """
 
     lst: Tensor
@@ -70,6 +74,8 @@ class WindowBatch:
     target: Tensor | None = None
     target_mask: Tensor | None = None
     scene: Tensor | None = None
+    future: Tensor | None = None
+    future_valid: Tensor | None = None
 
     def to(self, device: torch.device) -> WindowBatch:
         """The same batch with every tensor on ``device``."""
@@ -147,6 +153,10 @@ class TrainData:
         scenes: the scenes cache folder, or None.
         held_out: fraction of episodes held out.
         seed: split and window seed.
+        chunk: C, the actions per step of ``WindowBatch.future`` (``policy.chunk``).
+        tcp_index: where the TCP position sits in the proprioception when the cached actions
+            are coded relative to it (``tcp_relative``): ``future`` then holds each step's
+            later positions relative to the step's own TCP. None: actions are used as stored.
     """
 
     def __init__(
@@ -157,7 +167,13 @@ class TrainData:
         *,
         held_out: float = 0.2,
         seed: int = 0,
+        chunk: int = 1,
+        tcp_index: int | None = None,
     ) -> None:
+        if isinstance(chunk, bool) or chunk < 1:
+            raise InvalidInputError(f"chunk must be an int >= 1, got {chunk!r}")
+        self.chunk = chunk
+        self.tcp_index = tcp_index
         self.frames = EpisodeStore.open(frames / "store")
         self.targets = None if targets is None else EpisodeStore.open(targets / "store")
         self.scenes = None if scenes is None else EpisodeStore.open(scenes / "store")
@@ -252,6 +268,7 @@ class TrainData:
             scene = torch.from_numpy(
                 self.scenes.gather_windows(episodes, starts, length, ["scene"]).data["scene"]
             )
+        future, future_valid = self._future(episodes, starts, length, data, valid)
         return WindowBatch(
             lst=data["lst"],
             proprio=data["proprio"],
@@ -265,7 +282,33 @@ class TrainData:
             target=target,
             target_mask=mask,
             scene=scene,
+            future=future,
+            future_valid=future_valid,
         )
+
+    def _future(
+        self,
+        episodes: NDArray[np.int64],
+        starts: NDArray[np.int64],
+        length: int,
+        window: dict[str, Tensor],
+        valid: Tensor,
+    ) -> tuple[Tensor, Tensor]:
+        """(B, T, C, A) chunk targets and their (B, T, C) validity (see ``WindowBatch``)."""
+        c = self.chunk
+        if c == 1:
+            return window["action"][:, :, None], valid[:, :, None]
+        ext = self.frames.gather_windows(episodes, starts, length + c - 1, ["action", "proprio"])
+        action = torch.from_numpy(ext.data["action"])  # (B, T + C - 1, A)
+        future = action.unfold(1, c, 1).transpose(-1, -2).clone()  # (B, T, C, A)
+        future_valid = torch.from_numpy(ext.valid).unfold(1, c, 1) & valid[:, :, None]
+        if self.tcp_index is not None:
+            i = self.tcp_index
+            tcp = torch.from_numpy(ext.data["proprio"])[..., i : i + 3]  # (B, T + C - 1, 3)
+            later = tcp.unfold(1, c, 1).transpose(-1, -2)  # (B, T, C, 3): TCP at t + k
+            future[..., :3] += later - tcp[:, :length, None]
+        future = torch.where(future_valid[..., None], future, torch.zeros_like(future))
+        return future, future_valid
 
     def episodes_whole(self, episodes: NDArray[np.int64]) -> WindowBatch:
         """Whole episodes as one batch, padded at the end to the longest (for evaluation)."""
