@@ -520,12 +520,17 @@ class PolicyConfig(ConfigSection):
     # Action chunking (ours; lifd.do.policy): the head predicts the next `chunk` actions of
     # every step (all in the coding of the step's own proprioception), eq. 8's L1 covers them
     # all, and the stateful policy executes the average of every prediction made for the
-    # current step (temporal ensembling). 1 is eq. 7 as written: one action per step.
+    # current step (temporal ensembling), the prediction made i steps ago weighted
+    # exp(-ensemble_decay * i). 1 is eq. 7 as written: one action per step.
     chunk: int = 1
+    ensemble_decay: float = 0.01
 
     def _validate(self) -> None:
         self._require(len(self.hidden_sizes) > 0, "hidden_sizes", "must not be empty")
         self._positive("chunk")
+        self._require(
+            math.isfinite(self.ensemble_decay), "ensemble_decay", "must be a finite number"
+        )
         self._require(all(h > 0 for h in self.hidden_sizes), "hidden_sizes", "must all be > 0")
         self._positive("action_dim", "language_dim")
         self._non_negative("proprio_dim", "lambda_tv")

@@ -177,6 +177,28 @@ def test_om_success(worlds):
     assert not _settled(world).success
 
 
+def test_om_put_down_spot_is_a_fixed_offset_from_the_bowl_and_a_success(worlds):
+    from lifd.envs.ur5e.sampling import OM_PLACE_OFFSET
+    from lifd.envs.ur5e.tasks import BOWL_INNER_R, BOWL_WALL, REGION_X, REGION_Y
+
+    world = worlds["OM"]
+    rng = np.random.default_rng(RNG_SEED + 1)
+    for _ in range(30):
+        var = world.sample(rng)
+        task = var.task
+        spot = np.asarray(task.place_xy)
+        # What the expert aims for follows from what the camera sees (the bowl), not the seed.
+        np.testing.assert_allclose(spot - np.asarray(task.bowl_xy), OM_PLACE_OFFSET)
+        assert REGION_X[0] <= spot[0] <= REGION_X[1]
+        assert REGION_Y[0] <= spot[1] <= REGION_Y[1]
+        assert np.linalg.norm(spot - task.bowl_xy) - (BOWL_INNER_R + BOWL_WALL) > 0.05
+        for d in var.distractors:
+            assert np.linalg.norm(np.asarray(d.xy) - spot) > 0.05
+    world.reset(variation=var)
+    world.set_free_pose("pink_block", (*spot, TABLE_Z + BLOCK_HALF))
+    assert _settled(world).success
+
+
 def _slot(var: SAVariation, side: float) -> tuple[float, float, float]:
     c, yaw = np.asarray(var.container_xy), var.container_yaw
     xy = c + side * CONTAINER_SLOT_X * np.array([math.cos(yaw), math.sin(yaw)])

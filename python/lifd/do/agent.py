@@ -51,10 +51,7 @@ from lifd.do.language import LanguageEncoder
 from lifd.errors import InvalidDtypeError, InvalidInputError, NonFiniteError, ShapeError
 from lifd.model import LifdModel
 
-__all__ = ["ENSEMBLE_DECAY", "LifdPolicy", "PolicyDiagnostics", "Sampler"]
-
-ENSEMBLE_DECAY = 0.01
-"""Default :attr:`LifdPolicy.ensemble_decay` (ACT's temporal-ensembling constant)."""
+__all__ = ["LifdPolicy", "PolicyDiagnostics", "Sampler"]
 
 Sampler = Literal["fast", "naive"]
 """Which Imagine sampler :meth:`LifdPolicy.act` runs: ``Imagine.sample`` or the reference
@@ -127,7 +124,7 @@ class LifdPolicy:
         self._diagnostics: PolicyDiagnostics | None = None
         self._step = 0
         self._plans: list[NDArray[np.float32]] = []  # (C, A) robot units, oldest first
-        self._decay = ENSEMBLE_DECAY
+        self._decay = float(model.config.policy.ensemble_decay)
         self.reset(instruction)
 
     # ------------------------------------------------------------------------------------------
@@ -159,7 +156,7 @@ class LifdPolicy:
     def ensemble_decay(self) -> float:
         """How fast older chunk predictions lose weight (a finite float; 0 weighs all equally).
 
-        Only matters with ``policy.chunk`` > 1 (module doc).
+        Starts at ``policy.ensemble_decay``; only matters with ``policy.chunk`` > 1 (module doc).
         """
         return self._decay
 

@@ -216,6 +216,12 @@ def _yaw(rng: np.random.Generator, half_range: float) -> float:
     return float(rng.uniform(-half_range, half_range))
 
 
+OM_PLACE_OFFSET = (0.11, -0.13)
+"""Where the OM expert puts the block down, from the bowl's centre [m]: toward the arm and the
+policy camera's side (the block's side of the bowl), 6.7 cm beyond the rim, inside the object
+region for every bowl placement."""
+
+
 def _sample_om(rng: np.random.Generator, free: _Free, camera_pos: Sequence[float]) -> OMVariation:
     bowl_xy = (float(rng.uniform(-0.64, -0.47)), float(rng.uniform(-0.14, 0.14)))
     bowl_yaw = float(rng.uniform(0.0, 2 * math.pi / BOWL_SEGMENTS))
@@ -237,7 +243,12 @@ def _sample_om(rng: np.random.Generator, free: _Free, camera_pos: Sequence[float
     wall = float(np.clip(wall, *BOWL_WALL_RANGE))
     outer = BOWL_INNER_R + BOWL_WALL
     free.add(bowl_xy, outer)
-    place_xy = _sample_spot_near(rng, free, bowl_xy, (outer + 0.06, outer + 0.14), 0.05)
+    # The put-down spot is where the policy can tell from what it sees: a fixed offset from the
+    # bowl (OM_PLACE_OFFSET). A spot drawn at random around the bowl told the expert a direction
+    # the camera never shows, and a policy cloned from such demos averaged the directions to a
+    # standstill after the grasp (traced, December 2026). Distractors are drawn after it and
+    # keep clear of it.
+    place_xy = (bowl_xy[0] + OM_PLACE_OFFSET[0], bowl_xy[1] + OM_PLACE_OFFSET[1])
     free.add(place_xy, 0.05)
     return OMVariation(bowl_xy, bowl_yaw, occlusion, gap, wall, block_xy, block_yaw, place_xy)
 

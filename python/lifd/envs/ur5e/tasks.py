@@ -258,7 +258,8 @@ class OMVariation:
         wall_height: bowl wall height above the table [m], from ``occlusion`` and ``gap``.
         block_xy: (2,) block centre [m].
         block_yaw: [rad], near the wall's tangent so the jaws fit between block and wall.
-        place_xy: (2,) free spot outside the bowl where the expert puts the block [m].
+        place_xy: (2,) where the expert puts the block, `lifd.envs.ur5e.sampling.OM_PLACE_OFFSET`
+            from the bowl [m].
     """
 
     bowl_xy: tuple[float, float]
