@@ -23,11 +23,12 @@ without. The family plans keep their two-step waits between sub-tasks (off the O
 
 The family plans are reactive: before each sub-task they look at the task's progress
 (`lifd.envs.ur5e.tasks.TaskWorld.status`) and the object poses, so a failed placement is
-redone. OM picks the pink block with the jaws along the bowl's near wall and puts it down beside
-the bowl (`lifd.envs.ur5e.sampling.OM_PLACE_OFFSET`); SA inserts the blocks into the container's two slots in the asked order
-(jaws across the container), then puts them back where they started in the asked order; HTR
-lifts the occluder by its sides, sets it on the variation's free spot, then picks up the target
-and holds it; LR carries the green block onto the red one, aligned with it.
+redone. OM picks the pink block with the jaws along the bowl's near wall and puts it down
+beside the bowl (`lifd.envs.ur5e.sampling.OM_PLACE_OFFSET`); SA inserts the blocks into the
+container's two slots in the asked order (jaws across the container), then puts them back where
+they started in the asked order; HTR lifts the occluder by its sides, sets it on the
+variation's free spot, then picks up the target and holds it; LR carries the green block onto
+the red one, aligned with it.
 
 Measured with `evaluate_expert` over reset seeds 0-49 (default scene config, 10 Hz): OM 50/50
 (56 steps on average), SA 50/50 (293 steps), HTR 50/50 (106 steps), LR 50/50 (63 steps).
