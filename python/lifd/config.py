@@ -521,8 +521,11 @@ class PolicyConfig(ConfigSection):
     # every step (all in the coding of the step's own proprioception), eq. 8's L1 covers them
     # all, and the stateful policy executes the average of every prediction made for the
     # current step (temporal ensembling), the prediction made i steps ago weighted
-    # exp(-ensemble_decay * i). 1 is eq. 7 as written: one action per step.
-    chunk: int = 1
+    # exp(-ensemble_decay * i). 1 is eq. 7 as written: one action per step. 8 (ACT and
+    # Diffusion Policy predict 8-100 steps ahead): on OM at the demo's scale the closest
+    # approach of 10 matched rollouts fell from 7.4 to 4.9 cm (and 7.8 to 6.8 with the fixed
+    # put-down spot) against one action per step (December 2026).
+    chunk: int = 8
     ensemble_decay: float = 0.01
 
     def _validate(self) -> None:

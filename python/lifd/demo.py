@@ -135,6 +135,29 @@ and the teacher (0.4 / 0.6) carry and the completion and the slots at this scale
 With 8000 Imagine steps (180 demos) the completion nearly does (Ŝ at step 10: 0.73 / 1.01 cm,
 at step 0: 2.3 / 2.3) while the Focus features stay at 1.6 / 2.2 and the policy at 0/10
 (closest approach 6.4 cm): the slots and the head are the links left.
+
+December 24, evening (same machine), two changes that made the policy succeed at all:
+
+- the expert put the block down at a spot drawn at random around the bowl
+  (`lifd.envs.ur5e.sampling`), a direction no observation shows. A rollout traced after a good
+  grasp lifted and then crept 0.2-0.3 cm per step in no clear direction until the step limit:
+  the head's L1 answer to "where to" was the median of every direction. The expert now puts it
+  down at a fixed offset from the bowl (``OM_PLACE_OFFSET``); the privileged policies above,
+  which got the put-down spot among their eight numbers, never met this;
+- action chunks (``policy.chunk`` 8, `lifd.do.policy`): the head predicts each step's action
+  and the next seven, and the policy executes the mean of every prediction made for the
+  current step (ACT's temporal ensembling). Closest approach (10 matched rollouts, 60 demos):
+  7.4 -> 4.9 cm with the old put-down spot, 7.8 -> 6.8 cm with the new one; chunks of 16:
+  6.6 cm.
+
+Measured with both (10 matched rollouts; random 1/10, expert 10/10): 60 demos 1/10 (closest
+approach 6.8 cm; the one success took 88 of 90 steps, lifting 0.1-0.3 cm per step where the
+expert lifts 1 cm); 180 demos 3/10 (3.7 cm, 9.5 min with other work on the cores), the same
+three episodes with fixed slot noise in training (3.5 cm), 4000 policy steps (3.3 cm) or
+3000 Imagine steps (three others, 3.3 cm); with an auxiliary linear reconstruction of the
+standardised Ŝ from vec(Z_t) 4/10. The failures are the same episodes across those variants,
+the jaws 2-3 cm off the block in x and y, landing on its top edge or the bowl's wall: a bias
+of the features of that scene, not noise of the rollout.
 """
 
 from __future__ import annotations
@@ -236,7 +259,7 @@ SCALES: dict[str, DemoScale] = {
     ),
     "default": DemoScale(
         name="default",
-        demos=60,
+        demos=180,
         look_steps=4,
         look_batch=1,
         look_views=2,
@@ -246,7 +269,7 @@ SCALES: dict[str, DemoScale] = {
         batch_size=16,
         window=8,
         scene_steps=4,
-        seeds=2,
+        seeds=4,
         rollouts=5,
         max_steps=90,
         occlusion=0.3,

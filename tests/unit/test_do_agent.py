@@ -122,9 +122,20 @@ def test_zero_memory_forgets_the_history_only() -> None:
     first.zero_memory()
     second.zero_memory()
     assert first.memory is None
-    np.testing.assert_array_equal(first.act(observation(1)), second.act(observation(1)))
+    first.act(observation(1))
+    second.act(observation(1))
     assert first.diagnostics is not None
+    assert second.diagnostics is not None
+    assert torch.equal(first.diagnostics.scene, second.diagnostics.scene)
     assert first.diagnostics.step == 2
+    # The chunks planned before the zeroing still count; with one action per step the actions
+    # are equal too.
+    one, other = (make_policy(tiny_model(("policy.chunk=1",))) for _ in range(2))
+    one.act(observation(0))
+    other.act(observation(7))
+    one.zero_memory()
+    other.zero_memory()
+    np.testing.assert_array_equal(one.act(observation(1)), other.act(observation(1)))
 
 
 def test_reset_restarts_the_episode() -> None:

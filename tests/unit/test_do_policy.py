@@ -46,7 +46,7 @@ def test_head_has_the_configured_hidden_layers():
     linears = [m for m in head.mlp if isinstance(m, torch.nn.Linear)]
     widths = [(m.in_features, m.out_features) for m in linears]
     h1, h2 = CFG.policy.hidden_sizes
-    assert widths == [(F + P + L, h1), (h1, h2), (h2, A)]
+    assert widths == [(F + P + L, h1), (h1, h2), (h2, CFG.policy.chunk * A)]
 
 
 def test_head_rejects_wrong_widths_and_mismatched_leading_dims():
@@ -245,7 +245,7 @@ def test_chunk_head_predicts_c_actions_and_forward_is_the_first():
     assert out.shape == (2, 5, 4, h)
     torch.testing.assert_close(head(*x), out[:, :, 0])
     assert head.actions(out, torch.zeros(A), torch.ones(A)).shape == (2, 5, 4, A)
-    assert make_policy_head(CFG).chunk(*x).shape == (2, 5, 1, A)
+    assert chunk_head(1).chunk(*x).shape == (2, 5, 1, A)
 
 
 def test_chunk_loss_covers_every_demonstrated_position_and_smooths_first_actions():

@@ -13,7 +13,7 @@ from lifd.model import LifdModel
 from lifd.train.distributed import Dist
 from lifd.train.joint import JointBatches, JointObjective, JointParts, train_joint
 from lifd.train.parts import fresh_imagine, frozen_encoder, prepare_caches
-from lifd.train.policy import fresh_policy
+from lifd.train.policy import chunking, fresh_policy
 from lifd.train.windows import TrainData
 
 one_thread, cfg, store, cache = stage_fixtures("joint")
@@ -30,7 +30,7 @@ def test_one_step_reaches_every_trained_part_and_not_the_ema(cfg, store, cache):
         where=Dist(),
         progress=False,
     )
-    data = TrainData(caches.frames, held_out=0.25, seed=0)
+    data = TrainData(caches.frames, held_out=0.25, seed=0, **chunking(cfg))
     views = data.view_lst(caches.views)
     parts = JointParts(
         Teacher(cfg.teacher, cfg.d), fresh_imagine(cfg), fresh_policy(cfg, data.normalizer())

@@ -37,8 +37,8 @@ def _batch(cfg, action):
         start=torch.zeros(b, dtype=torch.long),
         view_row=torch.full((b, t), -1),
         scene=torch.randn(b, t, cfg.teacher.num_queries, cfg.d),
-        future=action[:, :, None],
-        future_valid=~zeros[:, :, None],
+        future=action[:, :, None].expand(b, t, cfg.policy.chunk, action.shape[-1]),
+        future_valid=torch.ones(b, t, cfg.policy.chunk, dtype=torch.bool),
     )
 
 
