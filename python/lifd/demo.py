@@ -157,7 +157,14 @@ three episodes with fixed slot noise in training (3.5 cm), 4000 policy steps (3.
 3000 Imagine steps (three others, 3.3 cm); with an auxiliary linear reconstruction of the
 standardised Ŝ from vec(Z_t) 4/10. The failures are the same episodes across those variants,
 the jaws 2-3 cm off the block in x and y, landing on its top edge or the bowl's wall: a bias
-of the features of that scene, not noise of the rollout.
+of the features of that scene, not noise of the rollout. 360 demos: 2/10 (4.7 cm, 14 min).
+
+So the default scale is now 180 demos with 20 evaluation episodes (4 seeds x 5): 7.6 min in
+all on a quiet machine (data 0.7, teacher 1.4, Imagine 1.8, policy 0.7, evaluation 2.8);
+lifd 5/20 (25 ± 5 %, closest approach 4.6 cm), under 30 % occlusion 0/20 (13.5 cm), random
+1/20, hold 0/20, expert 20/20. The report's bar (30 points above the best trivial baseline) is
+not met. On the same model, 20 episodes: ``ensemble_decay`` 0.3 instead of 0.01 4/20;
+16 slots (policy stage retrained) 3/20.
 """
 
 from __future__ import annotations
