@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from lifd.do.agent import LifdPolicy, PolicyDiagnostics
     from lifd.do.language import LanguageEncoder
-    from lifd.do.policy import PolicyHead, PolicyLoss, make_policy_head, policy_loss
+    from lifd.do.policy import PolicyHead, PolicyLoss, chunk_loss, make_policy_head, policy_loss
 
 __all__ = [
     "LanguageEncoder",
@@ -21,6 +21,7 @@ __all__ = [
     "PolicyDiagnostics",
     "PolicyHead",
     "PolicyLoss",
+    "chunk_loss",
     "make_policy_head",
     "policy_loss",
 ]
@@ -31,6 +32,7 @@ _HOMES = {
     "LanguageEncoder": "lifd.do.language",
     "PolicyHead": "lifd.do.policy",
     "PolicyLoss": "lifd.do.policy",
+    "chunk_loss": "lifd.do.policy",
     "make_policy_head": "lifd.do.policy",
     "policy_loss": "lifd.do.policy",
 }
