@@ -42,8 +42,11 @@ def test_one_step_reaches_every_trained_part_and_not_the_ema(cfg, store, cache):
     assert batch.subset_a[0] == 0
     assert batch.subset_b[0] == 0
     assert batch.target_views.shape[0] == int(batch.target_mask.sum()) > 0
-    loss, scalars = JointObjective(parts, cfg.policy.lambda_tv)(batch, torch.Generator())
-    assert set(scalars) == {"distill", "rf", "l1", "smooth", "gripper"}
+    weight = cfg.focus.reconstruction_weight
+    loss, scalars = JointObjective(parts, cfg.policy.lambda_tv, weight)(batch, torch.Generator())
+    assert set(scalars) == {"distill", "rf", "l1", "smooth", "gripper", "recon"}
+    assert weight > 0
+    assert scalars["recon"] > 0
     torch.autograd.backward(loss)
 
     def reached(module):
@@ -55,6 +58,7 @@ def test_one_step_reaches_every_trained_part_and_not_the_ema(cfg, store, cache):
     assert reached(parts.imagine.dit)
     assert reached(parts.policy.readout)
     assert reached(parts.policy.head)
+    assert reached(parts.policy.decoder)
     assert all(p.grad is None for p in parts.teacher.target.parameters())
 
 

@@ -52,10 +52,43 @@ def test_objective_trains_readout_and_head_on_normalised_actions(cfg):
     torch.autograd.backward(loss)
     pred = parts.predict(batch.scene, batch.proprio, batch.language, torch.Generator())
     assert pred.shape == (b, t, cfg.policy.action_dim)
-    expect = pred.detach().abs().sum(-1).mean()  # the target is 0 in normalised units
-    assert torch.isclose(scalars["l1"].detach(), expect, rtol=0.2)
+    # The same slot noise: every chunk position's L1 to the target, 0 in normalised units.
+    chunk = parts.predict_chunk(
+        batch.scene, batch.proprio, batch.language, torch.Generator().manual_seed(0)
+    )
+    assert chunk.shape == (b, t, cfg.policy.chunk, cfg.policy.action_dim)
+    expect = chunk.detach().abs().sum(-1).mean()
+    assert torch.isclose(scalars["l1"].detach(), expect, rtol=1e-5)
     assert all(p.grad is not None for p in parts.head.parameters())
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in parts.readout.parameters())
+
+
+def test_reconstruction_loss_trains_a_decoder_and_the_slots(cfg):
+    from dataclasses import replace
+
+    parts = fresh_policy(cfg, _norm(cfg))
+    assert parts.decoder is not None  # the default weight is positive
+    b, t = 2, 3
+    batch = _batch(cfg, torch.full((b, t, cfg.policy.action_dim), 2.0))
+    parts.readout.set_scene_statistics(torch.randn(16, cfg.teacher.num_queries, cfg.d) * 3 + 1)
+    generator = torch.Generator().manual_seed(1)
+    _, recon = parts.predict_and_reconstruct(batch.scene, batch.proprio, batch.language, generator)
+    focus = parts.readout(batch.scene.flatten(0, 1), generator=torch.Generator().manual_seed(1))
+    target = parts.readout.standardize(batch.scene.flatten(0, 1)).flatten(1)
+    expect = (parts.decoder(focus.features) - target).square().mean()
+    torch.testing.assert_close(recon, expect)
+    weighted = PolicyObjective(parts, lambda_tv=0.0, reconstruction_weight=2.0)
+    loss, scalars = weighted(batch, torch.Generator().manual_seed(1))
+    plain, _ = PolicyObjective(parts, lambda_tv=0.0)(batch, torch.Generator().manual_seed(1))
+    torch.testing.assert_close(loss, plain + 2.0 * scalars["recon"])
+    torch.autograd.backward(loss)
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in parts.decoder.parameters())
+    # Without the auxiliary loss there is no decoder and the term is 0.
+    off = replace(cfg, focus=replace(cfg.focus, reconstruction_weight=0.0))
+    bare = fresh_policy(off, _norm(off))
+    assert bare.decoder is None
+    _, zero = bare.predict_and_reconstruct(batch.scene, batch.proprio, batch.language)
+    assert zero.item() == 0.0
 
 
 def test_objective_scores_gripper_levels_against_the_demonstrated_one(cfg):

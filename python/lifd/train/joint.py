@@ -7,6 +7,7 @@ E stays frozen (its LST come from the frames and views caches); the teacher A_ph
 Focus readout and the Do head are optimised together under the sum of their objectives::
 
     L = L_distill (eq. 2, curriculum eq. 13) + L_RF (eq. 6 toward S*_t) + L_policy (eq. 8)
+        (+ focus.reconstruction_weight * the slots' reconstruction loss, ours, as in Staged)
 
 Our readings, where the paper leaves the coupling open:
 
@@ -115,15 +116,18 @@ class JointParts(nn.Module):
 class JointObjective(nn.Module):
     """The summed objective (a module, for DDP)."""
 
-    def __init__(self, parts: JointParts, lambda_tv: float) -> None:
+    def __init__(
+        self, parts: JointParts, lambda_tv: float, reconstruction_weight: float = 0.0
+    ) -> None:
         super().__init__()
         self.parts = parts
         self.lambda_tv = lambda_tv
+        self.reconstruction_weight = reconstruction_weight
 
     def forward(
         self, batch: JointBatch, generator: torch.Generator
     ) -> tuple[Tensor, dict[str, Tensor]]:
-        """``(total, {"distill", "rf", "l1", "smooth"})`` of one step."""
+        """``(total, {"distill", "rf", "l1", "smooth", "gripper", "recon"})`` of one step."""
         teacher, imagine, policy = self.parts.teacher, self.parts.imagine, self.parts.policy
         win = batch.windows
         distill = teacher.distillation_loss(batch.distill_views, batch.subset_a, batch.subset_b)
@@ -149,7 +153,7 @@ class JointObjective(nn.Module):
             scenes.append(_one_step_scene(imagine, ctx, generator))
         rf = rf / max(count, 1)
         scene = torch.stack(scenes, dim=1)
-        pred = policy.predict_chunk(scene, win.proprio, win.language, generator)
+        pred, recon = policy.predict_and_reconstruct(scene, win.proprio, win.language, generator)
         assert win.future is not None
         assert win.future_valid is not None
         act = chunk_loss(
@@ -159,13 +163,14 @@ class JointObjective(nn.Module):
             valid=win.future_valid,
             gripper=policy.gripper(win.future),
         )
-        total = distill + rf + act.total
+        total = distill + rf + act.total + self.reconstruction_weight * recon
         return total, {
             "distill": distill,
             "rf": rf,
             "l1": act.l1,
             "smooth": act.smoothness,
             "gripper": act.gripper,
+            "recon": recon,
         }
 
 
@@ -365,7 +370,9 @@ def train_joint(
 
     result = train_loop(
         config=config,
-        objective=JointObjective(parts, config.policy.lambda_tv),
+        objective=JointObjective(
+            parts, config.policy.lambda_tv, config.focus.reconstruction_weight
+        ),
         trained=parts,
         params=[p for p in parts.parameters() if p.requires_grad],
         batches=JointBatches(data, views, batch_size, window, steps, config.train.seed, where),

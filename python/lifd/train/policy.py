@@ -9,8 +9,11 @@ deployed policy runs) and samples ``Ŝ_t`` with a small number J of Euler steps 
 (cached, :func:`lifd.train.cache.build_scenes`). Each optimiser step then reads B windows of T
 steps of ``Ŝ_t``, proprioception, ``e_L`` and actions, runs slot attention (or the no-slots
 readout) and the policy head, and minimises eq. 8 (L1 + ``lambda_tv`` smoothness) on normalised
-actions. Actions and proprioception are normalised per dimension with the training episodes'
-mean and standard deviation (:class:`~lifd.train.windows.Normalizer`), saved with the weights.
+actions, plus ``focus.reconstruction_weight`` times an auxiliary loss of ours: a linear decoder
+must rebuild the standardised ``Ŝ_t`` from ``vec(Z_t)`` (probes showed the slots losing the
+block's position that ``Ŝ_t`` carries; the decoder is not part of the exported model).
+Actions and proprioception are normalised per dimension with the training episodes' mean and
+standard deviation (:class:`~lifd.train.windows.Normalizer`), saved with the weights.
 
 Held-out episodes are scored before and after: the L1 term of eq. 8 in the actions' own units
 (the sum of absolute errors over the A components, mean over steps).
@@ -80,6 +83,9 @@ class PolicyParts(nn.Module):
     Attributes:
         readout: slot attention (or the no-slots global readout).
         head: the policy MLP.
+        decoder: the linear map vec(Z_t) (K·d) -> standardised scene (M·d) of the auxiliary
+            reconstruction loss (``focus.reconstruction_weight``), or None without it. Training
+            only: the exported model has no decoder.
         action_mean, action_std: (A,) buffers.
         proprio_mean, proprio_std: (P,) buffers.
     """
@@ -89,10 +95,17 @@ class PolicyParts(nn.Module):
     proprio_mean: Tensor
     proprio_std: Tensor
 
-    def __init__(self, readout: SceneReadout, head: PolicyHead, norm: Normalizer) -> None:
+    def __init__(
+        self,
+        readout: SceneReadout,
+        head: PolicyHead,
+        norm: Normalizer,
+        decoder: nn.Linear | None = None,
+    ) -> None:
         super().__init__()
         self.readout = readout
         self.head = head
+        self.decoder = decoder
         for name, value in norm.as_dict().items():
             self.register_buffer(name, value.clone())
 
@@ -130,11 +143,30 @@ class PolicyParts(nn.Module):
         generator: torch.Generator | None = None,
     ) -> Tensor:
         """(B, T, C, H) raw head output of each step's chunk (:meth:`predict`'s arguments)."""
+        return self.predict_and_reconstruct(scene, proprio, language, generator)[0]
+
+    def predict_and_reconstruct(
+        self,
+        scene: Tensor,
+        proprio: Tensor,
+        language: Tensor,
+        generator: torch.Generator | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """:meth:`predict_chunk` and the () auxiliary reconstruction loss of the same slots.
+
+        The loss is the mean squared error between ``decoder(vec(Z_t))`` and the readout's
+        standardised ``Ŝ_t`` (a target without gradient), over every step and element; 0
+        without a decoder.
+        """
         b, t = scene.shape[:2]
-        focus = self.readout(scene.flatten(0, 1), generator=generator)
+        flat = scene.flatten(0, 1)
+        focus = self.readout(flat, generator=generator)
         features = focus.features.reshape(b, t, -1)
         out: Tensor = self.head.chunk(features, self.normalizer.proprio(proprio), language)
-        return out
+        if self.decoder is None:
+            return out, out.new_zeros(())
+        target = self.readout.standardize(flat).detach().flatten(1)  # (B·T, M·d)
+        return out, (self.decoder(focus.features) - target).square().mean()
 
     def actions(self, out: Tensor) -> Tensor:
         """(..., H) raw head output -> (..., A) normalised actions (the best-scored level)."""
@@ -155,25 +187,39 @@ def chunking(config: LifdConfig) -> dict[str, Any]:
 def fresh_policy(config: LifdConfig, norm: Normalizer) -> PolicyParts:
     """Readout and head initialised from ``train.seed`` with the given normalisation."""
     torch.manual_seed(config.train.seed + 3)
-    return PolicyParts(make_readout(config), make_policy_head(config), norm)
+    readout, head = make_readout(config), make_policy_head(config)
+    decoder = None
+    if config.focus.reconstruction_weight > 0:
+        scene = config.teacher.num_queries * config.d
+        decoder = nn.Linear(config.focus.num_slots * config.d, scene)
+    return PolicyParts(readout, head, norm, decoder)
 
 
 class PolicyObjective(nn.Module):
-    """Eq. 8 on normalised actions over windows of cached scenes (a module, for DDP)."""
+    """Eq. 8 on normalised actions over windows of cached scenes, plus the slots' auxiliary loss.
 
-    def __init__(self, parts: PolicyParts, lambda_tv: float) -> None:
+    The auxiliary reconstruction loss is weighted by ``reconstruction_weight`` (a module, for
+    DDP).
+    """
+
+    def __init__(
+        self, parts: PolicyParts, lambda_tv: float, reconstruction_weight: float = 0.0
+    ) -> None:
         super().__init__()
         self.parts = parts
         self.lambda_tv = lambda_tv
+        self.reconstruction_weight = reconstruction_weight
 
     def forward(
         self, batch: WindowBatch, generator: torch.Generator
     ) -> tuple[Tensor, dict[str, Tensor]]:
-        """``(total, {"l1", "smooth"})`` of one batch of windows."""
+        """``(total, {"l1", "smooth", "gripper", "recon"})`` of one batch of windows."""
         assert batch.scene is not None
         assert batch.future is not None
         assert batch.future_valid is not None
-        pred = self.parts.predict_chunk(batch.scene, batch.proprio, batch.language, generator)
+        pred, recon = self.parts.predict_and_reconstruct(
+            batch.scene, batch.proprio, batch.language, generator
+        )
         loss = chunk_loss(
             pred,
             self.parts.normalizer.action(batch.future),
@@ -181,7 +227,9 @@ class PolicyObjective(nn.Module):
             valid=batch.future_valid,
             gripper=self.parts.gripper(batch.future),
         )
-        return loss.total, {"l1": loss.l1, "smooth": loss.smoothness, "gripper": loss.gripper}
+        total = loss.total + self.reconstruction_weight * recon
+        scalars = {"l1": loss.l1, "smooth": loss.smoothness, "gripper": loss.gripper}
+        return total, {**scalars, "recon": recon}
 
 
 @torch.no_grad()
@@ -317,7 +365,9 @@ def train_policy(
     before = evaluate_policy(parts, data, held)
     result = train_loop(
         config=config,
-        objective=PolicyObjective(parts, config.policy.lambda_tv),
+        objective=PolicyObjective(
+            parts, config.policy.lambda_tv, config.focus.reconstruction_weight
+        ),
         trained=parts,
         params=[p for p in parts.parameters() if p.requires_grad],
         batches=lambda s: data.sample(batch_size, window, s, where.rank).to(where.device),
