@@ -486,8 +486,9 @@ class FocusConfig(ConfigSection):
     # vec(Z_t) must reconstruct the standardised scene tokens (mean squared error per element),
     # so the slots keep what the completed scene says about where things are. The paper trains
     # the slots from the policy loss alone: 0. Measured on the demo (OM, 180 demos, the same 20
-    # episodes, December 2026): 5/20 successes without, 7/20 with weight 1 (the same five and
-    # two more); with 10 other episodes 3/10 and 4/10.
+    # episodes, December 2026): 5/20 successes without, 6/20 with weight 1 (the same five and
+    # one more; a variant drawing separate slots for the loss: 7/20, and 3/10 -> 4/10 on 10
+    # episodes of an earlier run).
     reconstruction_weight: float = 1.0
 
     def _validate(self) -> None:

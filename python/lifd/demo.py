@@ -162,9 +162,11 @@ of the features of that scene, not noise of the rollout. 360 demos: 2/10 (4.7 cm
 So the default scale is now 180 demos with 20 evaluation episodes (4 seeds x 5): 7.6 min in
 all on a quiet machine (data 0.7, teacher 1.4, Imagine 1.8, policy 0.7, evaluation 2.8);
 lifd 5/20 (25 ± 5 %, closest approach 4.6 cm), under 30 % occlusion 0/20 (13.5 cm), random
-1/20, hold 0/20, expert 20/20. The report's bar (30 points above the best trivial baseline) is
-not met. On the same model, 20 episodes: ``ensemble_decay`` 0.3 instead of 0.01 4/20;
-16 slots (policy stage retrained) 3/20.
+1/20, hold 0/20, expert 20/20. On the same model, 20 episodes: ``ensemble_decay`` 0.3
+instead of 0.01 4/20; 16 slots (policy stage retrained) 3/20. With the slots' auxiliary
+reconstruction loss (``focus.reconstruction_weight`` 1, now the default; ours): 6/20 (30 ± 6 %,
+4.2 cm; the five episodes and one more), occluded 0/20. The report's bar (30 points above the
+best trivial baseline) is not met.
 """
 
 from __future__ import annotations
