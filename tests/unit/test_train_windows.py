@@ -207,7 +207,7 @@ def test_chunk_targets_are_later_actions_rebased_onto_the_steps_own_tcp(world):
     one = TrainData(caches.frames, held_out=0.2, seed=0).sample(2, 4, step=0)
     assert one.future is not None
     assert one.future_valid is not None
-    assert torch.equal(one.future[:, :, 0], one.action)
+    assert torch.equal(one.future[:, :, 0], one.action * one.valid[..., None])
     assert torch.equal(one.future_valid[:, :, 0], one.valid)
     with pytest.raises(InvalidInputError, match="chunk"):
         TrainData(caches.frames, chunk=0)

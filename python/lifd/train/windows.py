@@ -297,7 +297,8 @@ class TrainData:
         """(B, T, C, A) chunk targets and their (B, T, C) validity (see ``WindowBatch``)."""
         c = self.chunk
         if c == 1:
-            return window["action"][:, :, None], valid[:, :, None]
+            future, future_valid = window["action"][:, :, None], valid[:, :, None]
+            return torch.where(future_valid[..., None], future, 0.0), future_valid
         ext = self.frames.gather_windows(episodes, starts, length + c - 1, ["action", "proprio"])
         action = torch.from_numpy(ext.data["action"])  # (B, T + C - 1, A)
         future = action.unfold(1, c, 1).transpose(-1, -2).clone()  # (B, T, C, A)
