@@ -143,7 +143,7 @@ class PolicyParts(nn.Module):
         generator: torch.Generator | None = None,
     ) -> Tensor:
         """(B, T, C, H) raw head output of each step's chunk (:meth:`predict`'s arguments)."""
-        return self.predict_and_reconstruct(scene, proprio, language, generator)[0]
+        return self._chunk_and_features(scene, proprio, language, generator)[0]
 
     def predict_and_reconstruct(
         self,
@@ -158,15 +158,26 @@ class PolicyParts(nn.Module):
         standardised ``Ŝ_t`` (a target without gradient), over every step and element; 0
         without a decoder.
         """
-        b, t = scene.shape[:2]
-        flat = scene.flatten(0, 1)
-        focus = self.readout(flat, generator=generator)
-        features = focus.features.reshape(b, t, -1)
-        out: Tensor = self.head.chunk(features, self.normalizer.proprio(proprio), language)
+        out, features = self._chunk_and_features(scene, proprio, language, generator)
         if self.decoder is None:
             return out, out.new_zeros(())
-        target = self.readout.standardize(flat).detach().flatten(1)  # (B·T, M·d)
-        return out, (self.decoder(focus.features) - target).square().mean()
+        target = self.readout.standardize(scene.flatten(0, 1)).detach().flatten(1)  # (B·T, M·d)
+        return out, (self.decoder(features) - target).square().mean()
+
+    def _chunk_and_features(
+        self,
+        scene: Tensor,
+        proprio: Tensor,
+        language: Tensor,
+        generator: torch.Generator | None,
+    ) -> tuple[Tensor, Tensor]:
+        """(B, T, C, H) raw head output and the (B·T, K·d) Focus features it read."""
+        b, t = scene.shape[:2]
+        focus = self.readout(scene.flatten(0, 1), generator=generator)
+        out: Tensor = self.head.chunk(
+            focus.features.reshape(b, t, -1), self.normalizer.proprio(proprio), language
+        )
+        return out, focus.features
 
     def actions(self, out: Tensor) -> Tensor:
         """(..., H) raw head output -> (..., A) normalised actions (the best-scored level)."""
