@@ -33,11 +33,22 @@ if [ ! -x .venv/bin/python ]; then
 fi
 stamp=".venv/.requirements-$(cat requirements.txt requirements-nodeps.txt | sha256sum | cut -c1-16)"
 if [ ! -f "$stamp" ]; then
+  # The first install unpacks about 7 GB (torch's CUDA wheels alone are 5 GB) from about 3 GB of
+  # downloads; say so plainly instead of failing halfway with "No space left on device".
+  need_gb=10
+  free_gb=$(df -Pk .venv | awk 'NR == 2 {print int($4 / 1048576)}')
+  if [ -n "$free_gb" ] && [ "$free_gb" -lt "$need_gb" ]; then
+    echo "[setup] error: installing the dependencies needs about $need_gb GB free on the disk" \
+      "holding $PWD/.venv; only $free_gb GB is free" >&2
+    exit 1
+  fi
   say "installing pinned dependencies (requirements.txt; the first run downloads torch)"
-  .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -r requirements.txt
+  # No pip cache: it would keep a second copy of the downloads that nothing here reuses.
+  pip=(.venv/bin/python -m pip install -q --no-cache-dir)
+  "${pip[@]}" --upgrade pip
+  "${pip[@]}" -r requirements.txt
   # Packages whose own pins conflict with ours (metaworld pins an old mujoco): no resolution.
-  .venv/bin/python -m pip install -q --no-deps -r requirements-nodeps.txt
+  "${pip[@]}" --no-deps -r requirements-nodeps.txt
   rm -f .venv/.requirements-*
   touch "$stamp"
 fi
