@@ -96,6 +96,25 @@ def test_rig_d435i_policy_camera():
     assert cams.d435i_intrinsics(224, 224)[0, 0] == pytest.approx(291.8, abs=0.05)
 
 
+def test_rig_front_camera_can_stand_closer_than_the_ring():
+    centre = (-0.55, 0.0, 0.7)
+    ring = cams.default_rig(centre)
+    rig = cams.default_rig(centre, front_radius=0.55, front_elevation=0.5)
+    front = np.asarray(rig["front"].pos) - centre
+    assert np.hypot(front[0], front[1]) == pytest.approx(0.55)
+    assert front[2] == pytest.approx(0.5)
+    assert front[1] < 0  # still on the -y side, facing +y
+    assert abs(front[0]) < 1e-12
+    cam = rig["front"]  # looks at the centre: it projects to the image centre
+    uv, z = cams.project(np.array([centre]), cam.intrinsics(), cam.extrinsics())
+    np.testing.assert_allclose(uv[0], [(cam.width - 1) / 2, (cam.height - 1) / 2], atol=1e-9)
+    assert z[0] == pytest.approx(np.linalg.norm(front))
+    for name in cams.VIEW_NAMES[1:]:  # the other six views stay where they were
+        assert rig[name] == ring[name]
+    with pytest.raises(InvalidInputError, match="front_radius"):
+        cams.default_rig(front_radius=0.0)
+
+
 def test_intrinsics_from_fovy_pixel_centre_convention():
     k = cams.intrinsics_from_fovy(45.0, 224, 224)
     assert k[0, 0] == pytest.approx(270.4, abs=0.05)  # FEASIBILITY.md section 2

@@ -747,6 +747,8 @@ def default_rig(
     resolution: tuple[int, int] = (224, 224),
     policy_camera: Literal["generic", "d435i"] = "generic",
     policy_resolution: tuple[int, int] | None = None,
+    front_radius: float | None = None,
+    front_elevation: float | None = None,
 ) -> CameraRig:
     """The seven training views around a table centre, in :data:`VIEW_NAMES` order.
 
@@ -771,6 +773,10 @@ def default_rig(
             front view gets the D435i colour FoV, ``fovy = 42``; :data:`D435I_COLOR_FOV_DEG`).
         policy_resolution: ``(W, H)`` of the front view; defaults to ``resolution`` (use e.g.
             ``(320, 180)`` for the D435i's 16:9, 69 x 42 degree image).
+        front_radius: horizontal distance of the front camera from the centre; defaults to
+            ``radius`` (a policy camera closer than the ring frames the workspace tighter).
+        front_elevation: height of the front camera above the centre; defaults to
+            ``elevation``.
 
     Returns:
         The rig, front camera first.
@@ -779,7 +785,15 @@ def default_rig(
         InvalidInputError: A non-positive distance or bad resolution.
     """
     center = _vec("table_center", table_center, 3)
-    for name, value in (("radius", radius), ("elevation", elevation), ("top_height", top_height)):
+    front_radius = radius if front_radius is None else front_radius
+    front_elevation = elevation if front_elevation is None else front_elevation
+    for name, value in (
+        ("radius", radius),
+        ("elevation", elevation),
+        ("top_height", top_height),
+        ("front_radius", front_radius),
+        ("front_elevation", front_elevation),
+    ):
         if not value > 0:
             raise InvalidInputError(f"{name} must be positive, got {value!r}")
     if policy_camera not in ("generic", "d435i"):
@@ -792,8 +806,9 @@ def default_rig(
 
     def side(name: str) -> CameraSpec:
         az = math.radians(front_azimuth_deg + _SIDE_AZIMUTH[name])
-        pos = center + np.array([radius * math.cos(az), radius * math.sin(az), elevation])
         is_front = name == ANCHOR_VIEW
+        r, h = (front_radius, front_elevation) if is_front else (radius, elevation)
+        pos = center + np.array([r * math.cos(az), r * math.sin(az), h])
         return CameraSpec.looking_at(
             name,
             pos.tolist(),

@@ -76,6 +76,12 @@ __all__ = ["TaskWorld"]
 
 FloatArray = npt.NDArray[np.float64]
 
+FRONT_RADIUS = 0.55
+FRONT_ELEVATION = 0.5
+"""Where the policy camera stands from the workspace centre [m]: horizontally toward -y, and
+above the table (0.74 m away, looking 42 degrees down). The six other views stand on a 1 m ring
+0.6 m up."""
+
 _PINK = (0.95, 0.42, 0.66, 1.0)
 _GREEN = (0.16, 0.68, 0.24, 1.0)
 _RED = (0.82, 0.12, 0.1, 1.0)
@@ -316,6 +322,8 @@ class TaskWorld:
             resolution=self.config.view_size,
             policy_camera="d435i",
             policy_resolution=self.config.image_size,
+            front_radius=FRONT_RADIUS,
+            front_elevation=FRONT_ELEVATION,
         )
         self.rig.add_to_spec(spec)
         self.model, self.handles = build_model(spec=spec)
