@@ -657,9 +657,13 @@ class TrainConfig(ConfigSection):
     steps: int = 50_000
     # Length of the observation windows the recurrent memory is trained on (ours).
     window: int = 16
+    # Occluded copies of every demo episode in the frames cache: its policy images under one
+    # random gray square per step covering U(0, 0.6) of the image, with the unmasked teacher's
+    # targets (ours; lifd.train.cache.build_frames). 0 trains on the clean demos only.
+    occluded_copies: int = 0
 
     def _validate(self) -> None:
-        self._non_negative("seed", "weight_decay", "warmup_steps", "grad_clip")
+        self._non_negative("seed", "weight_decay", "warmup_steps", "grad_clip", "occluded_copies")
         self._positive("batch_size", "lr", "steps", "window")
 
 

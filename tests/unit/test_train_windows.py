@@ -122,6 +122,50 @@ def test_caches_are_reused_and_keyed_by_their_inputs(world, cfg, tmp_path):
     assert tgt == caches.targets  # the same teacher finds its targets
 
 
+def test_occluded_copies_follow_their_source_with_its_views_and_actions(world, cfg, tmp_path):
+    store, encoder = world[0], world[1]
+    lang = LanguageEncoder(cfg.policy, backend="hashed")
+    args = (cfg.encoder.image_size, lang.encode_one, lang.model_id)
+    plain = build_frames(store, tmp_path, encoder.encode, "k", *args)
+    both = build_frames(store, tmp_path, encoder.encode, "k", *args, occluded_copies=2)
+    assert both[0] != plain[0]  # another cache, keyed by the copies
+    again = build_frames(store, tmp_path / "again", encoder.encode, "k", *args, occluded_copies=2)
+    demo = EpisodeStore.open(store)
+    frames, views = EpisodeStore.open(both[0] / "store"), EpisodeStore.open(both[1] / "store")
+    ref = EpisodeStore.open(again[0] / "store")
+    plain_frames = EpisodeStore.open(plain[0] / "store")
+    assert len(frames) == len(views) == 3 * len(demo)
+    for i in range(len(frames)):
+        source, copy = divmod(i, 3)
+        assert (frames.meta(i)["source"], frames.meta(i)["occluded"]) == (source, copy)
+        assert np.array_equal(views.read(i, "views_lst"), views.read(3 * source, "views_lst"))
+        for name in ("action", "proprio", "view_row"):
+            assert np.array_equal(frames.read(i, name), plain_frames.read(source, name))
+        lst = np.asarray(frames.read(i, "lst"))
+        assert np.array_equal(lst, ref.read(i, "lst"))  # the masks are reproducible
+        clean = np.asarray(plain_frames.read(source, "lst"))
+        if copy == 0:
+            assert np.array_equal(lst, clean)
+        else:  # masked images encode differently (a fraction 0 draw on every step is ~0)
+            assert not np.allclose(lst, clean)
+    with pytest.raises(InvalidInputError, match="occluded_copies"):
+        build_frames(store, tmp_path, encoder.encode, "k", *args, occluded_copies=-1)
+
+
+def test_the_split_keeps_copies_with_their_source_and_holds_out_clean_episodes(world, cfg):
+    store, encoder = world[0], world[1]
+    lang = LanguageEncoder(cfg.policy, backend="hashed")
+    root = store.parent / "copies"
+    frames, _ = build_frames(
+        store, root, encoder.encode, "k", cfg.encoder.image_size, lang.encode_one, "h",
+        occluded_copies=1,
+    )  # fmt: skip
+    data = TrainData(frames, held_out=0.4, seed=3)
+    train, held = split_episodes(5, 0.4, seed=3)  # what 5 demos without copies split into
+    assert list(data.train_episodes) == sorted([*(2 * train), *(2 * train + 1)])
+    assert list(data.held_out_episodes) == list(2 * held)
+
+
 def test_a_store_without_the_schema_fields_is_refused(tmp_path, world, cfg):
     from lifd.data.store import Field
 

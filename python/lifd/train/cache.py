@@ -11,8 +11,13 @@ another resolution make a new cache instead of reusing a stale one:
 
 - ``frames-<key>``: per policy step ``lst`` (N, d), ``proprio`` (P,), ``action`` (A,),
   ``language`` (L,) and ``view_row`` (row of the step in the views cache, -1 without views);
-  key = demo store content + encoder weights + image size + language encoder.
-- ``views-<key>`` (same key): per training-view step ``views_lst`` (V, N, d) and ``step``.
+  key = demo store content + encoder weights + image size + language encoder + occluded
+  copies. Each demo episode is one frames episode (metadata ``source`` = its demo index,
+  ``occluded`` = 0), followed by its occluded copies (``occluded`` = 1, 2, ...: the same steps
+  with the policy image covered by random gray squares, see :func:`build_frames`).
+- ``views-<key>`` (same key): per training-view step ``views_lst`` (V, N, d) and ``step``, one
+  episode per frames episode (a copy repeats its source's views: the teacher sees every scene
+  unmasked).
 - ``targets-<key>``: aligned with the frames, ``target`` (M, d) = ``S*_t`` and ``target_mask``
   (true on steps with training views); key = frames key + teacher weights.
 - ``scenes-<key>``: aligned with the frames, ``scene`` (M, d): Imagine's ``Ŝ_t`` with memory
@@ -41,6 +46,7 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from lifd.data.store import EpisodeStore, Field
+from lifd.envs.occlusion import MAX_OCCLUDED_FRACTION, occlude_squares
 from lifd.errors import InvalidInputError, UnknownFieldError
 from lifd.imagine.model import Imagine
 
@@ -193,9 +199,19 @@ def build_frames(
     *,
     names: DemoFields = DemoFields(),
     chunk: int = 64,
+    occluded_copies: int = 0,
     progress: bool = False,
 ) -> tuple[Path, Path]:
     """LST of every policy frame and of every training view of a demo store (cached).
+
+    With ``occluded_copies`` = k > 0 every demo episode is followed by k copies whose policy
+    images are covered by random gray squares (the evaluation's occluders,
+    ``lifd.envs.occlusion.occlude_squares``, one square), a fresh mask per step covering a
+    fraction drawn uniformly from [0, 0.6] (the occlusion sweep's range). Proprioception,
+    actions and training views are the source's, so Imagine learns to complete the scene
+    toward the unmasked teacher's targets from what its memory kept (ours; the paper names no
+    training augmentation). The masks are drawn from a generator seeded by (demo index, copy),
+    so a rebuilt cache is identical.
 
     Args:
         demo_path: the demo store folder.
@@ -207,14 +223,25 @@ def build_frames(
         language_key: the language encoder's id.
         names: the demo store's field names.
         chunk: images per encoder call.
+        occluded_copies: occluded copies of each demo episode (>= 0).
         progress: show a progress bar.
 
     Returns:
         ``(frames folder, views folder)``.
+
+    Raises:
+        InvalidInputError: A negative or non-integer ``occluded_copies``.
     """
+    if isinstance(occluded_copies, bool) or not isinstance(occluded_copies, int):
+        raise InvalidInputError(f"occluded_copies must be an int, got {occluded_copies!r}")
+    if occluded_copies < 0:
+        raise InvalidInputError(f"occluded_copies must be >= 0, got {occluded_copies}")
     demo = EpisodeStore.open(demo_path)
     _check_demo(demo, names)
-    key = file_fingerprint(store_fingerprint(demo_path), encoder_key, str(image_size), language_key)
+    parts = [store_fingerprint(demo_path), encoder_key, str(image_size), language_key]
+    if occluded_copies:  # keeps the key of caches built before copies existed
+        parts.append(f"occluded-{occluded_copies}")
+    key = file_fingerprint(*parts)
     root = Path(cache_root)
     frames_dir, views_dir = root / f"frames-{key}", root / f"views-{key}"
     if frames_dir.is_dir() and views_dir.is_dir():
@@ -243,43 +270,52 @@ def build_frames(
             for index in tqdm(range(len(demo)), desc="encode demos", disable=not progress):
                 meta = demo.meta(index)
                 instruction = str(meta.get(names.instruction, ""))
-                rgb = images_to_tensor(demo.read(index, names.rgb), image_size)
-                lst = _batched(encode, rgb, chunk)  # (T, N, d)
+                raw = np.asarray(demo.read(index, names.rgb))  # (T, H, W, 3)
                 has = np.asarray(demo.read(index, names.has_views)).reshape(-1) != 0
                 steps = np.flatnonzero(has)
                 view_row = np.full(len(has), -1, np.int64)
                 view_row[steps] = np.arange(len(steps))
-                vout.begin_episode({"source": index})
+                views_lst = None
                 if len(steps):
                     views = np.concatenate(  # (K, V, H, W, 3), one decoded step each
                         [demo.read(index, names.views, int(s), int(s) + 1) for s in steps]
                     )
                     imgs = images_to_tensor(views, image_size)
                     flat = _batched(encode, imgs.flatten(0, 1), chunk)
-                    vout.extend(
-                        {
-                            "views_lst": flat.reshape(len(steps), -1, n, d).numpy(),
-                            "step": steps.astype(np.int64),
-                        }
-                    )
-                vout.end_episode()
+                    views_lst = flat.reshape(len(steps), -1, n, d).numpy()
                 emb = language(instruction) if instruction else torch.zeros(lang_dim)
-                fout.begin_episode({"source": index, "instruction": instruction, **_small(meta)})
-                fout.extend(
-                    {
-                        "lst": lst.float().numpy(),
-                        "proprio": np.asarray(demo.read(index, names.proprio), np.float32),
-                        "action": np.asarray(demo.read(index, names.action), np.float32),
-                        "language": np.repeat(emb.numpy()[None], len(has), axis=0),
-                        "view_row": view_row,
-                    }
-                )
-                fout.end_episode()
+                common = {
+                    "proprio": np.asarray(demo.read(index, names.proprio), np.float32),
+                    "action": np.asarray(demo.read(index, names.action), np.float32),
+                    "language": np.repeat(emb.numpy()[None], len(has), axis=0),
+                    "view_row": view_row,
+                }
+                for copy in range(occluded_copies + 1):
+                    images = raw if copy == 0 else _occluded(raw, index, copy)
+                    lst = _batched(encode, images_to_tensor(images, image_size), chunk)
+                    vout.begin_episode({"source": index, "occluded": copy})
+                    if views_lst is not None:
+                        vout.extend({"views_lst": views_lst, "step": steps.astype(np.int64)})
+                    vout.end_episode()
+                    head = {"source": index, "occluded": copy, "instruction": instruction}
+                    fout.begin_episode({**head, **_small(meta)})
+                    fout.extend({"lst": lst.float().numpy(), **common})
+                    fout.end_episode()
         _build(views_dir, lambda tmp: _move_into(views_tmp, tmp))
         shutil.rmtree(views_tmp, ignore_errors=True)
 
     _build(frames_dir, write)
     return frames_dir, views_dir
+
+
+def _occluded(images: NDArray[np.uint8], index: int, copy: int) -> NDArray[np.uint8]:
+    """(T, H, W, 3) images, each covered by one gray square of a fraction ~ U(0, 0.6)."""
+    rng = np.random.default_rng([index, copy, 0x0CC])
+    out = np.empty_like(images)
+    for t, image in enumerate(images):
+        fraction = float(rng.uniform(0.0, MAX_OCCLUDED_FRACTION))
+        out[t] = occlude_squares(image, fraction, seed=rng).images
+    return out
 
 
 def _move_into(src: Path, dst: Path) -> None:

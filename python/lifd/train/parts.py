@@ -129,7 +129,8 @@ def prepare_caches(
     """Build (rank 0) or wait for (other ranks) the frames, views and targets caches.
 
     Args:
-        config: ``encoder.image_size`` and ``policy`` (language width).
+        config: ``encoder.image_size``, ``policy`` (language width) and
+            ``train.occluded_copies``.
         store: the demo store folder.
         cache_root: where the caches live.
         encoder: the frozen E.
@@ -162,6 +163,7 @@ def prepare_caches(
             config.encoder.image_size,
             lang.encode_one,
             lang.model_id,
+            occluded_copies=config.train.occluded_copies,
             progress=progress,
         )
         tgt = (

@@ -144,6 +144,26 @@ def split_episodes(
     return np.sort(order[n_held:]).astype(np.int64), np.sort(order[:n_held]).astype(np.int64)
 
 
+def _split_by_source(
+    frames: EpisodeStore, held_out: float, seed: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """:func:`split_episodes` over the demo episodes of a frames cache, copies kept together.
+
+    An occluded copy (metadata ``occluded`` > 0) goes where its source demo episode goes, so no
+    held-out scene is trained on; the held-out episodes are the unoccluded ones only, so their
+    scores mean the same with and without copies. Without copies this is
+    ``split_episodes(len(frames), held_out, seed)``.
+    """
+    metas = [frames.meta(i) for i in range(len(frames))]
+    source = np.array([int(m.get("source", i)) for i, m in enumerate(metas)], np.int64)
+    occluded = np.array([int(m.get("occluded", 0)) for m in metas], np.int64)
+    demos = np.unique(source)
+    train, held = split_episodes(len(demos), held_out, seed)
+    in_train = np.isin(source, demos[train])
+    in_held = np.isin(source, demos[held]) & (occluded == 0)
+    return np.flatnonzero(in_train).astype(np.int64), np.flatnonzero(in_held).astype(np.int64)
+
+
 class TrainData:
     """Aligned caches of one demo store, split by episode, with window sampling.
 
@@ -183,7 +203,7 @@ class TrainData:
                 raise InvalidInputError(f"the {name} cache does not match the frames cache")
         self.lengths = lengths
         self.seed = seed
-        self.train_episodes, self.held_out_episodes = split_episodes(len(lengths), held_out, seed)
+        self.train_episodes, self.held_out_episodes = _split_by_source(self.frames, held_out, seed)
 
     def normalizer(self) -> Normalizer:
         """Action and proprioception statistics of the training episodes."""
