@@ -226,6 +226,8 @@ class DemoScale:
             flow needs more optimisation than a few hundred CPU steps at 1e-3 give it.
         scene: the UR5e nuisance variation of demos and rollouts (`lifd.envs.suite`): ``plain``
             (fixed lighting, no distractors) or ``full``; MetaWorld runs always use ``full``.
+        action_noise: sigma [m] of the DART noise the UR5e demos are recorded with
+            (`lifd.data.generate.GenerateConfig.action_noise`); MetaWorld demos have none.
     """
 
     name: str
@@ -246,6 +248,7 @@ class DemoScale:
     view_every: int = 5
     imagine_lr: float = 3e-3
     scene: str = "plain"
+    action_noise: float = 0.0
 
 
 SCALES: dict[str, DemoScale] = {
@@ -457,6 +460,7 @@ def phase_data(s: DemoSettings) -> dict[str, Any]:
         workers=min(s.workers, s.scale.demos),
         seed=s.seed,
         scene=s.scene,
+        action_noise=s.scale.action_noise if s.suite == "ur5e" else 0.0,
     )
     summary = generate(cfg, s.out / "demos", progress=s.progress)
     if summary.failed:

@@ -110,8 +110,53 @@ class NeverSucceeds(FakeSuite):
         return False
 
 
+class NudgeEnv(FakeEnv):
+    """Keeps what it was sent."""
+
+    def reset(self, seed):
+        self.sent = []
+        return super().reset(seed)
+
+    def step(self, action):
+        self.sent.append(np.array(action))
+        return super().step(action)
+
+
+class NudgeExpert:
+    """Walks x by 1 per step from where it was last sent; travels on even steps only."""
+
+    def __init__(self, env):
+        self.env = env
+
+    def reset(self):
+        self.pos = np.zeros(3)
+        self.transporting = False
+        self.nudges = []
+
+    def act(self, obs):
+        self.pos = self.pos + np.array([1.0, 0.0, 0.0])
+        self.transporting = obs["t"] % 2 == 0
+        return np.array([*self.pos, 1.0], np.float32)
+
+    def nudge(self, offset):
+        self.nudges.append(np.array(offset))
+        self.pos = self.pos + offset
+
+
+class NudgeSuite(FakeSuite):
+    name = "nudge"
+    action_dim = 4
+
+    def make_env(self, task, resolution, views, view_resolution, scene="full"):
+        return NudgeEnv(task, resolution, views)
+
+    def make_expert(self, env):
+        return NudgeExpert(env)
+
+
 register_suite("fake", FakeSuite)
 register_suite("never", NeverSucceeds)
+register_suite("nudge", NudgeSuite)
 
 
 def _cfg(**kw):
@@ -189,9 +234,12 @@ def test_resume_skips_finished_demos_and_refuses_other_settings(tmp_path):
     assert generate(_cfg(demos=3), out, progress=False).written == 0  # nothing left to do
     with pytest.raises(ConfigError, match="--seed 0"):
         generate(_cfg(seed=5), out, progress=False)
-    with pytest.raises(ConfigError, match=r"--views front,top --scene full, not .* --views top,f"):
+    with pytest.raises(
+        ConfigError,
+        match=r"--views front,top --scene full --action-noise 0.0, not .* --views top,f",
+    ):
         generate(_cfg(views=("top", "front")), out, progress=False)  # same shapes, other order
-    with pytest.raises(ConfigError, match=r"--scene full, not .* --scene plain"):
+    with pytest.raises(ConfigError, match=r"--scene full --action-noise 0.0, not .* --scene plain"):
         generate(_cfg(scene="plain"), out, progress=False)
     with pytest.raises(ConfigError, match=r"scene must be one of \['full', 'plain'\]"):
         generate(_cfg(scene="dim"), tmp_path / "other", progress=False)
@@ -271,6 +319,43 @@ def test_cli_generates_and_resumes(tmp_path, capsys):
 
 
 @pytest.mark.slow  # the UR5e physics alone takes seconds per episode
+def test_action_noise_is_sent_while_travelling_and_the_expert_action_recorded():
+    from lifd.data.generate import record_episode
+
+    suite = get_suite("nudge")
+    env = suite.make_env("A", (8, 8), (), (8, 8))
+    expert = suite.make_expert(env)
+    _, _, _, steps, _ = record_episode(suite, env, expert, "A", 7, (), 1, (8, 8), 0.01)
+    sent, recorded = np.stack(env.sent), steps["action"]
+    travelled = np.arange(len(recorded)) % 2 == 0
+    offsets = sent - recorded
+    assert np.abs(offsets[~travelled]).max() == 0  # nothing added off the travels
+    assert np.all(np.abs(offsets[travelled][:, :2]) > 0)  # x and y perturbed ...
+    assert np.abs(offsets[:, 2:]).max() == 0  # ... z and the gripper never
+    np.testing.assert_allclose(np.stack(expert.nudges)[:, :2], offsets[travelled][:, :2])
+    assert 0.002 < np.abs(offsets[travelled][:, :2]).mean() < 0.03  # sigma 1 cm
+    # The expert plans on from where the robot was sent: x walks 1 per step from there.
+    np.testing.assert_allclose(recorded[1:, 0] - sent[:-1, 0], 1.0, atol=1e-6)
+    first = sent.copy()
+    record_episode(suite, env, expert, "A", 7, (), 1, (8, 8), 0.01)
+    np.testing.assert_array_equal(np.stack(env.sent), first)  # reproducible from the seed
+    plain = get_suite("fake")
+    fenv = plain.make_env("A", (8, 8), (), (8, 8))
+    with pytest.raises(ConfigError, match="cannot"):
+        record_episode(plain, fenv, plain.make_expert(fenv), "A", 7, (), 1, (8, 8), 0.01)
+    for bad in (-0.01, 0.5, True):
+        with pytest.raises(ConfigError, match="action_noise"):
+            _cfg(action_noise=bad)
+
+
+def test_a_store_records_its_action_noise_and_refuses_another(tmp_path):
+    out = tmp_path / "d"
+    generate(_cfg(suite="nudge", demos=1, action_noise=0.01), out, progress=False)
+    assert DemoReader(out).meta(0).extra["action_noise"] == 0.01
+    with pytest.raises(ConfigError, match=r"--action-noise 0.01, not .* --action-noise 0.0"):
+        generate(_cfg(suite="nudge", demos=2), out, progress=False)
+
+
 def test_a_real_ur5e_demo(tmp_path):
     pytest.importorskip("mujoco")
     from lifd.envs.render import GLUnavailableError

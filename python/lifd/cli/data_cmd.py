@@ -48,6 +48,13 @@ def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action i
         help="nuisance variation: 'full' (default) or, UR5e only, 'plain' (fixed lighting, no "
         "distractors)",
     )
+    gen.add_argument(
+        "--action-noise",
+        type=float,
+        default=0.0,
+        help="sigma [m] of x/y noise on the positions sent while the expert travels, which it "
+        "then steers back from (DART; UR5e; default 0)",
+    )
     gen.add_argument("--workers", type=int, default=1, help="rendering processes (default 1)")
     gen.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
     gen.add_argument(
@@ -90,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         max_attempts=args.max_attempts,
         scene=args.scene,
+        action_noise=args.action_noise,
     )
     summary = generate(config, args.out, progress=not args.quiet)
     print(

@@ -96,6 +96,10 @@ class GenerateConfig:
         max_attempts: expert episodes tried per demo before giving up on it.
         scene: the suite's scene setting (`lifd.envs.suite.Suite.scenes`; UR5e ``"full"`` or
             ``"plain"``), stored in each episode's metadata as ``scene``.
+        action_noise: sigma [m] of Gaussian noise on the x and y of the positions sent to the
+            robot while the expert travels (DART, Laskey et al. 2017; see
+            :func:`record_episode`); 0 records the expert's own path. Stored in the metadata
+            as ``action_noise``. Needs an expert with ``nudge`` (the UR5e experts).
     """
 
     suite: str = "ur5e"
@@ -109,6 +113,7 @@ class GenerateConfig:
     seed: int = 0
     max_attempts: int = 10
     scene: str = "full"
+    action_noise: float = 0.0
 
     def __post_init__(self) -> None:
         """Checks the numbers and sizes (names are checked against the suite by `generate`)."""
@@ -122,6 +127,9 @@ class GenerateConfig:
             value: object = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ConfigError(f"{name} must be an integer >= {low}, got {value!r}")
+        noise: object = self.action_noise
+        if isinstance(noise, bool) or not isinstance(noise, int | float) or not 0 <= noise < 0.1:
+            raise ConfigError(f"action_noise must be a number of metres in [0, 0.1), got {noise!r}")
         object.__setattr__(self, "resolution", parse_resolution(self.resolution))
         if self.view_resolution is not None:
             object.__setattr__(self, "view_resolution", parse_resolution(self.view_resolution))
@@ -193,16 +201,34 @@ def record_episode(
     views: Sequence[str],
     view_every: int,
     view_size: tuple[int, int],
+    action_noise: float = 0.0,
 ) -> tuple[bool, str, dict[str, Any], dict[str, NDArray[Any]], dict[str, NDArray[Any]] | None]:
     """Runs one expert episode of ``task`` from reset seed ``seed`` and records it.
 
     Step ``t`` holds the observation at ``t`` (training views rendered from that same state)
     and the action the expert took after seeing it.
 
+    With ``action_noise`` = sigma > 0, on each step where the expert travels
+    (``expert.transporting``) the robot is sent the expert's action with N(0, sigma^2) added
+    to its x and y, the expert is told (``expert.nudge``) and plans on from there, and the
+    expert's own action is what is recorded: the demos then show the way back from states off
+    the expert's path, which a cloned policy reaches by drifting. The noise comes from a
+    generator seeded by ``seed``, so a demo is reproducible.
+
     Returns:
         (success, instruction, extras, steps, views) as in :class:`EpisodeData`.
+
+    Raises:
+        ConfigError: ``action_noise`` > 0 with an expert that cannot be nudged.
     """
     from lifd.envs.cameras import world_from_camera
+
+    nudge = getattr(expert, "nudge", None)
+    if action_noise > 0 and nudge is None:
+        raise ConfigError(
+            f"action_noise needs an expert that can be nudged; {type(expert).__name__} cannot"
+        )
+    noise_rng = np.random.default_rng([seed, 0xDA27])
 
     obs, info = suite.reset(env, seed)
     expert.reset()
@@ -230,7 +256,15 @@ def record_episode(
         rgb.append(image)
         proprio.append(prop)
         action.append(act)
-        obs, _, terminated, truncated, info = env.step(act)
+        sent = act
+        if action_noise > 0 and getattr(expert, "transporting", False):
+            offset = np.zeros(3)
+            offset[:2] = noise_rng.normal(0.0, action_noise, 2)
+            assert nudge is not None
+            nudge(offset)
+            sent = act.copy()
+            sent[:3] += offset.astype(np.float32)
+        obs, _, terminated, truncated, info = env.step(sent)
         t += 1
         if terminated or truncated:
             break
@@ -283,7 +317,15 @@ class _Worker:
         for attempt in range(cfg.max_attempts):
             seed = (first + attempt) % 2**31
             ok, instruction, extras, steps, views = record_episode(
-                self.suite, env, expert, job.task, seed, self.views, cfg.view_every, cfg.views_size
+                self.suite,
+                env,
+                expert,
+                job.task,
+                seed,
+                self.views,
+                cfg.view_every,
+                cfg.views_size,
+                cfg.action_noise,
             )
             if ok or attempt == cfg.max_attempts - 1:
                 return EpisodeData(
@@ -358,13 +400,17 @@ def _done_jobs(
         if meta.suite != suite.name:
             continue
         scene = str(meta.extra.get("scene", "full"))
-        stored = (meta.base_seed, meta.view_every, meta.cameras, scene)
-        if stored != (config.seed, config.view_every, views, config.scene):
+        noise = float(meta.extra.get("action_noise", 0.0))
+        stored = (meta.base_seed, meta.view_every, meta.cameras, scene, noise)
+        wanted = (config.seed, config.view_every, views, config.scene, config.action_noise)
+        if stored != wanted:
             raise ConfigError(
                 f"{store.path} was generated with --seed {meta.base_seed} --view-every "
-                f"{meta.view_every} --views {','.join(meta.cameras)} --scene {scene}, not --seed "
-                f"{config.seed} --view-every {config.view_every} --views {','.join(views)} "
-                f"--scene {config.scene}; resume with the same settings or choose another --out"
+                f"{meta.view_every} --views {','.join(meta.cameras)} --scene {scene} "
+                f"--action-noise {noise}, not --seed {config.seed} --view-every "
+                f"{config.view_every} --views {','.join(views)} --scene {config.scene} "
+                f"--action-noise {config.action_noise}; resume with the same settings or "
+                "choose another --out"
             )
         done.add((meta.task, meta.index))
     return done
@@ -395,7 +441,7 @@ def _write(
         base_seed=config.seed,
         lifd_version=__version__,
         schema_version=SCHEMA_VERSION,
-        extra={**data.extras, "scene": config.scene},
+        extra={**data.extras, "scene": config.scene, "action_noise": float(config.action_noise)},
     )
     try:
         return write_demo(store, meta, data.steps, data.views)

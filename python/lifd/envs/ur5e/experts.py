@@ -144,6 +144,9 @@ class ScriptedExpert:
         self._last: Action | None = None
         self.phase = "idle"
         """What the expert is doing (for logs)."""
+        self.transporting = False
+        """Whether the last action was a step of a travel at ``transport_speed`` (the moves
+        between objects, not the slow final approach, the lifts or the gripper's steps)."""
 
     # -- public --------------------------------------------------------------------------------
 
@@ -158,6 +161,7 @@ class ScriptedExpert:
         self._plan = plans[self.env.family]()
         self._last = None
         self.phase = "start"
+        self.transporting = False
 
     def act(self, obs: dict[str, Any] | None = None) -> Action:
         """The next action.
@@ -184,6 +188,18 @@ class ScriptedExpert:
     def done(self) -> bool:
         """Whether the plan has ended."""
         return self.phase == "done"
+
+    def nudge(self, offset: Sequence[float]) -> None:
+        """Move the commanded TCP position by ``offset`` (3,) [m, base frame].
+
+        For recording with perturbed actions (DART, Laskey et al. 2017): the robot was sent
+        ``action + offset``, and the plan goes on from there, so the next actions steer back
+        toward the same goal, labels of the states a drifting policy visits.
+        """
+        off = np.asarray(offset, dtype=np.float64)
+        if off.shape != (3,) or not np.isfinite(off).all():
+            raise ConfigError(f"a nudge is a finite (3,) offset, got {offset!r}")
+        self._pos = self._pos + off
 
     # -- state ---------------------------------------------------------------------------------
 
@@ -213,6 +229,7 @@ class ScriptedExpert:
 
     def _line(self, target: FloatArray, yaw: float, speed: float) -> Iterator[Action]:
         dt = self.env.dt
+        self.transporting = speed == self.transport_speed
         while True:
             d = target - self._pos
             dist = float(np.linalg.norm(d))
@@ -229,6 +246,7 @@ class ScriptedExpert:
             yield self._action()
 
     def _wait(self, steps: int) -> Iterator[Action]:
+        self.transporting = False
         for _ in range(steps):
             yield self._action()
 
@@ -253,6 +271,7 @@ class ScriptedExpert:
         ``done`` is checked before each step, so no two steps of one observation differ.
         """
         self._width = width
+        self.transporting = False
         for _ in range(steps):
             if done():
                 return
