@@ -228,6 +228,8 @@ class DemoScale:
             (fixed lighting, no distractors) or ``full``; MetaWorld runs always use ``full``.
         action_noise: sigma [m] of the DART noise the UR5e demos are recorded with
             (`lifd.data.generate.GenerateConfig.action_noise`); MetaWorld demos have none.
+        occluded_copies: occluded copies of each demo that Imagine and the policy train on
+            (``train.occluded_copies``, `lifd.train.cache.build_frames`).
     """
 
     name: str
@@ -249,6 +251,7 @@ class DemoScale:
     imagine_lr: float = 3e-3
     scene: str = "plain"
     action_noise: float = 0.0
+    occluded_copies: int = 0
 
 
 SCALES: dict[str, DemoScale] = {
@@ -268,6 +271,8 @@ SCALES: dict[str, DemoScale] = {
         rollouts=1,
         max_steps=12,
         occlusion=0.3,
+        action_noise=0.01,
+        occluded_copies=1,
     ),
     "default": DemoScale(
         name="default",
@@ -285,6 +290,8 @@ SCALES: dict[str, DemoScale] = {
         rollouts=5,
         max_steps=90,
         occlusion=0.3,
+        action_noise=0.01,
+        occluded_copies=1,
     ),
 }
 """The named scales of ``lifd demo --scale``."""
@@ -432,6 +439,17 @@ class _Phases:
         return {k: float(v["seconds"]) for k, v in self.done.items()}
 
 
+def _noise_note(s: DemoSettings) -> str:
+    sc, parts = s.scale, []
+    if sc.action_noise > 0 and s.suite == "ur5e":
+        parts.append(f"recorded with {100 * sc.action_noise:g} cm DART noise")
+    if sc.occluded_copies:
+        parts.append(
+            f"{sc.occluded_copies} occluded cop{'y' if sc.occluded_copies == 1 else 'ies'} each"
+        )
+    return "".join(f"; {p}" for p in parts)
+
+
 def _config(s: DemoSettings) -> LifdConfig:
     from lifd.envs.suite import get_suite
 
@@ -441,6 +459,7 @@ def _config(s: DemoSettings) -> LifdConfig:
         f"policy.action_dim={suite.action_dim}",
         f"train.seed={s.seed}",
         f"train.window={s.scale.window}",
+        f"train.occluded_copies={s.scale.occluded_copies}",
         f"policy.action_coding={s.coding}",
     ]
     return apply_overrides(s.config, sets)
@@ -815,7 +834,8 @@ def _markdown(
         f"# lifd demo ({sc.name} scale, {s.suite}: {', '.join(s.tasks)})",
         "",
         f"Scale: {data['episodes']} expert demos ({data['steps']} steps, mean length "
-        f"{data['mean_length']:.1f}; scene `{s.scene}`{_SCENE_NOTE.get(s.scene, '')}); "
+        f"{data['mean_length']:.1f}; scene `{s.scene}`{_SCENE_NOTE.get(s.scene, '')}"
+        f"{_noise_note(s)}); "
         f"training steps look {sc.look_steps} (x{sc.look_batch} "
         f"scenes), teacher {sc.teacher_steps}, Imagine {sc.imagine_steps}, policy "
         f"{sc.policy_steps} (batch {sc.batch_size}, window {sc.window}); evaluation "
