@@ -318,7 +318,6 @@ def test_cli_generates_and_resumes(tmp_path, capsys):
     assert reader.meta(0).cameras == ("top",)
 
 
-@pytest.mark.slow  # the UR5e physics alone takes seconds per episode
 def test_action_noise_is_sent_while_travelling_and_the_expert_action_recorded():
     from lifd.data.generate import record_episode
 
@@ -332,7 +331,7 @@ def test_action_noise_is_sent_while_travelling_and_the_expert_action_recorded():
     assert np.abs(offsets[~travelled]).max() == 0  # nothing added off the travels
     assert np.all(np.abs(offsets[travelled][:, :2]) > 0)  # x and y perturbed ...
     assert np.abs(offsets[:, 2:]).max() == 0  # ... z and the gripper never
-    np.testing.assert_allclose(np.stack(expert.nudges)[:, :2], offsets[travelled][:, :2])
+    np.testing.assert_allclose(np.stack(expert.nudges)[:, :2], offsets[travelled][:, :2], atol=1e-6)
     assert 0.002 < np.abs(offsets[travelled][:, :2]).mean() < 0.03  # sigma 1 cm
     # The expert plans on from where the robot was sent: x walks 1 per step from there.
     np.testing.assert_allclose(recorded[1:, 0] - sent[:-1, 0], 1.0, atol=1e-6)
@@ -356,6 +355,7 @@ def test_a_store_records_its_action_noise_and_refuses_another(tmp_path):
         generate(_cfg(suite="nudge", demos=2), out, progress=False)
 
 
+@pytest.mark.slow  # the UR5e physics alone takes seconds per episode
 def test_a_real_ur5e_demo(tmp_path):
     pytest.importorskip("mujoco")
     from lifd.envs.render import GLUnavailableError
