@@ -4,13 +4,15 @@ Phases, each a small function writing into its own folder under the run folder `
 finished phase records itself in ``out/phases.json`` and is skipped when the same command runs
 again into the same folder (the training stages also resume mid-way from their checkpoints):
 
-1. ``data``: scripted-expert demos of the scale's task(s) (`lifd.data.generate`) in ``demos/``;
+1. ``data``: scripted-expert demos of the scale's task(s) (`lifd.data.generate`) in ``demos/``,
+   UR5e ones recorded with the scale's DART noise (``DemoScale.action_noise``);
 2. ``prepare``: the training store ``train-demos/``: the demos in the network's action coding
    (`lifd.do.actions`; UR5e ``tcp_relative``: the position relative to the current TCP position,
    the proprioception's rotation vector in one hemisphere; MetaWorld's actions are already
    deltas and stay ``absolute``);
 3. ``look``, ``teacher``, ``imagine``, ``policy``: the four Staged stages (`lifd.train`), in
-   ``train/<stage>/``, with the shared feature caches in ``train/cache/``;
+   ``train/<stage>/``, with the shared feature caches in ``train/cache/`` (holding the scale's
+   occluded copies of the demos, ``DemoScale.occluded_copies``);
 4. ``model``: the stages' weights assembled into one `lifd.model.LifdModel` folder ``model/``;
 5. ``eval``: matched-seed closed-loop rollouts of the trained policy, the scripted expert and
    the trivially bad baselines (`HoldPolicy`, `RandomPolicy`), SCI against the frozen teacher,
@@ -183,13 +185,25 @@ bowl's wall, with no lateral correction, because no demo ever shows one. Three c
   demo also enters Imagine and the policy with its images under a random gray square of
   U(0, 0.6) per step, toward the unmasked teacher's targets. 8/20 clean, and under 30 %
   occlusion 1/20 with the closest approach 4.0 cm (was 11-15);
-- DART-style demos (``action_noise`` 1 cm, `lifd.data.generate.record_episode`): while the
-  expert travels, the position sent is perturbed and the expert plans on from there, so the
-  demos show the way back. With the copies: 6/20 clean, **5/20 under 30 % occlusion** (3.7 cm).
+- DART-style demos (``action_noise``, `lifd.data.generate.record_episode`): while the expert
+  travels, the position sent is perturbed and the expert plans on from there, so the demos
+  show the way back. With the copies, sigma 1 cm: 6/20 clean, 5/20 under 30 % occlusion
+  (3.7 cm); sigma 2 cm (now the default): 9/20 clean (45 ± 17 %, 2.9 cm), **7/20 under 30 %
+  occlusion** (35 ± 15 %, 2.9 cm); random 2/20, hold 0/20, expert 20/20.
 
-Clean success of the last two on 60 matched episodes (12 seeds x 5, the demo's 20 first):
-copies alone 25/60 (41.7 ± 6.7 %), with DART 22/60 (36.7 ± 4.8 %), the same within their
-errors; DART's gain is under occlusion, so the default has both. DEFAULT_RESULT
+Clean success on 60 matched episodes (12 seeds x 5, the demo's 20 first; `lifd eval`): copies
+alone 25/60 (41.7 ± 6.7 %), with 1 cm DART 22/60 (36.7 ± 4.8 %), with 2 cm 21/60
+(35.0 ± 7.0 %; random 3/60): the same within their errors, about 37 %, so the demo's 20
+episodes read high for the default. DART's gain is under occlusion, so the default has both.
+The demos with 2 cm noise are longer (57 steps on average, 47 without), and the copies double
+the frames Imagine and the policy train on: 10.6 min in all on a quiet machine (data 1.1,
+teacher 2.6, Imagine 2.5, policy 1.5, evaluation 2.8). Probes of the default model at step 0 /
+5 / 10 (Euclidean cm; mean predictor 8.9): LST 1.2 / 1.5 / 1.6, S* 1.7 / 2.3 / 2.3, Ŝ 3.6 /
+3.6 / 2.8, Focus 2.9 / 2.6 / 2.3 (coarser than without copies and noise, where Ŝ was 2.8 /
+2.5 / 1.8, yet it succeeds more). A traced miss (seed 866323917): the jaws came down 1.3-2 cm
+beside the block in x onto the bowl's wall, 3.8 cm above the grasp height, closed, lifted,
+opened and tried again, three times, each time a little off; the policy now corrects
+sideways on the way down (0.8 cm at the first landing), which no demo showed before DART.
 """
 
 from __future__ import annotations
