@@ -180,6 +180,7 @@ class ScriptedExpert:
         nxt = next(self._plan, None)
         if nxt is None:
             self.phase = "done"
+            self.transporting = False
             nxt = self._last if self._last is not None else self._action()
         self._last = nxt
         return nxt
