@@ -44,11 +44,31 @@ def test_staged_run_improves_teacher_imagine_and_policy(tmp_path, capsys):
     # The teacher's two subsets agree better on held-out views, without collapse.
     assert teacher["after"]["disagreement"] < teacher["before"]["disagreement"]
     assert teacher["after"]["effective_rank"] > 2
-    # Trained completion is closer to the teacher than an untrained one; so is FiLM-only.
+    # Trained completion is closer to the teacher than an untrained one, and than FiLM-only,
+    # whose readout learnt from the policy alone (the paper's Table II comparison).
     assert sci["trained"] < sci["untrained"]
-    assert sci["film_only"] < sci["untrained"]
-    # The policy's held-out L1 falls.
+    assert sci["trained"] < sci["statistics_only"]
+    assert sci["trained"] < sci["film_only"]
+    assert "FiLM-only ablation (policy-trained, same steps)" in out
+    # The policy's held-out L1 falls; FiLM-only's is reported beside it.
     assert l1["after"] < l1["before"]
-    for stage in ("look", "teacher", "imagine", "imagine-film-only", "policy"):
+    assert l1["film_only"] > 0
+    for stage in ("look", "teacher", "imagine", "policy", "policy-film-only"):
         assert (tmp_path / "run" / stage / "report.json").is_file()
     assert (tmp_path / "run" / "policy" / "model" / "model.safetensors").is_file()
+
+
+def test_a_film_only_staged_run_has_no_stage_3(tmp_path, capsys):
+    store = synthetic_demo_store(tmp_path / "demos", episodes=6, steps=8, view_every=2)
+    args = ["train", "staged", "--store", str(store), "--out", str(tmp_path / "run")]
+    args += ["--steps", "20", "--look-steps", "0", "--batch-size", "4", "--window", "3"]
+    args += ["--language", "hashed", "--quiet", "--preset", "tiny"]
+    for item in (*SMALL_OVERRIDES, "ablation.film_only=true"):
+        args += ["--set", item]
+    assert main(args) == 0
+    assert "FiLM-only ablation (policy-trained, same steps)" in capsys.readouterr().out
+    report = json.loads((tmp_path / "run" / "report.json").read_text())
+    assert set(report["sci"]) == {"untrained", "film_only"}
+    assert report["sci"]["film_only"] != report["sci"]["untrained"]  # stage 4 moved the readout
+    assert not (tmp_path / "run" / "imagine").exists()
+    assert (tmp_path / "run" / "policy" / "imagine.safetensors").is_file()

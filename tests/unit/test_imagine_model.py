@@ -234,9 +234,12 @@ def test_film_only_reads_the_condition_out_deterministically():
     out = model.sample(ctx, generator=gen(1))
     torch.testing.assert_close(out, model.sample(ctx, 3, generator=gen(2)), rtol=0, atol=0)
     assert out.shape == (2, M, D)
-    loss = model.loss(ctx.lst, ctx.readout, target, generator=gen(0))
-    torch.testing.assert_close(loss, F.mse_loss(out, target))
-    loss.backward()
+    # No completion objective toward the teacher: the readout learns from the policy's loss.
+    with pytest.raises(InvalidInputError, match="no completion loss"):
+        model.loss(ctx.lst, ctx.readout, target, generator=gen(0))
+    scene = model.film_scene(ctx)
+    torch.testing.assert_close(scene.detach(), out)
+    scene.square().sum().backward()
     for name, p in model.named_parameters():
         if name.startswith(("memory.", "fusion.null")):
             continue  # the context was computed without gradient; no dropout without CFG
@@ -244,6 +247,8 @@ def test_film_only_reads_the_condition_out_deterministically():
         assert p.grad.abs().sum() > 0, name
     with pytest.raises(InvalidInputError, match="film_only"):
         model.velocity(randn(2, M, D), torch.rand(2), ctx)
+    with pytest.raises(InvalidInputError, match="film_only"):
+        make().film_scene(ctx)
 
 
 def test_bad_shapes_name_the_argument():

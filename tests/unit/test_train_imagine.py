@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import torch
 from safetensors.torch import load_file
 from train_helpers import run_kwargs, stage_fixtures
 
 from lifd.cli.main import main
+from lifd.config import apply_overrides
+from lifd.errors import ConfigError
 from lifd.imagine.model import Imagine
 from lifd.train.fixture import SMALL_OVERRIDES
 from lifd.train.imagine import imagine_window_loss, train_imagine
@@ -80,3 +83,10 @@ def test_cli_trains_imagine_and_refuses_a_missing_store(tmp_path, store, cache, 
     assert (tmp_path / "run" / "imagine.safetensors").is_file()
     assert main(["train", "imagine", "--out", str(tmp_path / "x")]) != 0
     assert "needs --store" in capsys.readouterr().err
+
+
+def test_film_only_has_no_stage_3(tmp_path, cfg, store, cache):
+    film = apply_overrides(cfg, ["ablation.film_only=true"])
+    with pytest.raises(ConfigError, match="lifd train policy"):
+        train_imagine(film, store, tmp_path / "film", **run_kwargs(cache))
+    assert not (tmp_path / "film").exists()

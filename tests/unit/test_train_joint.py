@@ -83,3 +83,30 @@ def test_run_writes_its_parts_and_resumes_exactly(tmp_path, cfg, store, cache):
     a = load_file(tmp_path / "a" / "policy.safetensors")
     b = load_file(tmp_path / "b" / "policy.safetensors")
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_film_only_joint_has_no_rf_term_and_trains_the_readout_by_the_policy(cfg, store, cache):
+    from lifd.config import apply_overrides
+
+    film = apply_overrides(cfg, ["ablation.film_only=true"])
+    caches = prepare_caches(
+        film,
+        store,
+        cache,
+        frozen_encoder(film, None),
+        None,
+        language="hashed",
+        where=Dist(),
+        progress=False,
+    )
+    data = TrainData(caches.frames, held_out=0.25, seed=0, **chunking(film))
+    parts = JointParts(
+        Teacher(film.teacher, film.d), fresh_imagine(film), fresh_policy(film, data.normalizer())
+    ).train()
+    batch = JointBatches(data, data.view_lst(caches.views), 3, 4, 10, 0, Dist())(0)
+    assert int(batch.target_mask.sum()) > 0  # targets exist; FiLM-only does not regress on them
+    loss, scalars = JointObjective(parts, film.policy.lambda_tv)(batch, torch.Generator())
+    assert float(scalars["rf"]) == 0.0
+    torch.autograd.backward(loss)
+    for part in (parts.imagine.memory, parts.imagine.fusion, parts.imagine.readout):
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in part.parameters())

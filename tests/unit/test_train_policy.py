@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
+import pytest
 import torch
 from safetensors.torch import load_file
 from train_helpers import run_kwargs, stage_fixtures
 
+from lifd.errors import InvalidInputError
 from lifd.model import LifdModel
-from lifd.train.policy import PolicyObjective, fresh_policy, train_policy
+from lifd.train.parts import fresh_imagine
+from lifd.train.policy import PolicyObjective, film_scenes, fresh_policy, train_policy
 from lifd.train.windows import Normalizer
 
 one_thread, cfg, store, cache = stage_fixtures("policy")
@@ -133,3 +137,55 @@ def test_run_lowers_validation_l1_exports_a_model_and_resumes(tmp_path, cfg, sto
     assert again.resumed_from == 7
     other = load_file(tmp_path / "b" / "policy.safetensors")
     assert all(torch.equal(state[k], other[k]) for k in state)
+
+
+def test_film_only_objective_trains_its_readout_through_the_policy_loss(cfg):
+    from lifd.config import apply_overrides
+    from lifd.imagine.model import Imagine
+
+    film = apply_overrides(cfg, ["ablation.film_only=true"])
+    parts, imagine = fresh_policy(film, _norm(film)), Imagine(film).train()
+    b, t = 2, 3
+    batch = _batch(film, torch.full((b, t, film.policy.action_dim), 2.0))
+    batch = dataclasses.replace(batch, lst=torch.randn(b, t, film.num_tokens, film.d), scene=None)
+    loss, _ = PolicyObjective(parts, 0.0, imagine=imagine)(batch, torch.Generator())
+    torch.autograd.backward(loss)
+    for part in (imagine.memory, imagine.fusion, imagine.readout, parts.head):
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in part.parameters())
+    # The scenes it reads: the readout of every step, memory carried from the window's start.
+    memory, expect = None, []
+    for i in range(t):
+        memory, ctx = imagine.step(batch.lst[:, i], memory)
+        expect.append(imagine.sample(ctx))
+    torch.testing.assert_close(film_scenes(imagine, batch.lst).detach(), torch.stack(expect, 1))
+    with pytest.raises(InvalidInputError, match="film_only"):
+        PolicyObjective(parts, 0.0, imagine=Imagine(cfg))
+
+
+def test_film_only_run_trains_imagine_with_the_policy_and_scores_its_sci(
+    tmp_path, cfg, store, cache
+):
+    from lifd.config import apply_overrides
+
+    film = apply_overrides(cfg, ["ablation.film_only=true"])
+    kw = run_kwargs(cache, steps=12, batch_size=4, checkpoint_every=4)
+    run = train_policy(film, store, tmp_path / "a", **kw)
+    assert {"l1", "sci"} <= set(run.before) & set(run.after)
+    assert run.after["l1"] < run.before["l1"]
+    assert run.after["sci"] != run.before["sci"]  # the readout moved
+    trained = load_file(tmp_path / "a" / "imagine.safetensors")
+    model = LifdModel.load(tmp_path / "a" / "model")
+    assert model.config.ablation.film_only
+    exported = model.imagine.state_dict()
+    assert all(torch.equal(exported[k], v) for k, v in trained.items())
+    fresh = fresh_imagine(film).state_dict()
+    readout = [k for k in trained if k.startswith("readout.")]
+    assert readout
+    assert any(not torch.equal(trained[k], fresh[k]) for k in readout)
+    assert json.loads((tmp_path / "a" / "report.json").read_text())["film_only"] is True
+    # Exact resume covers the Imagine it trains, too.
+    train_policy(film, store, tmp_path / "b", stop_after=5, **kw)
+    again = train_policy(film, store, tmp_path / "b", **kw)
+    assert again.resumed_from == 5
+    other = load_file(tmp_path / "b" / "imagine.safetensors")
+    assert all(torch.equal(trained[k], other[k]) for k in trained)

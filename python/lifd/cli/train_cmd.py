@@ -289,18 +289,20 @@ def _print_staged(report: dict[str, Any], out: Path) -> None:
     print("teacher, held-out views:")
     print(format_table(["metric", "before", "after"], rows))
     sci = report["sci"]
+    labels = {
+        "untrained": "untrained",
+        "statistics_only": "untrained, in the targets' space (their mean and scale set)",
+        "film_only": "FiLM-only ablation (policy-trained, same steps)",
+        "trained": "trained",
+    }
     print("SCI of generated tokens vs the teacher, held-out episodes (lower is better):")
-    print(
-        format_table(
-            ["Imagine", "SCI"],
-            [
-                ["untrained", f"{sci['untrained']:.4f}"],
-                ["FiLM-only ablation (same steps)", f"{sci['film_only']:.4f}"],
-                ["trained", f"{sci['trained']:.4f}"],
-            ],
-        )
-    )
+    rows = [[labels[k], f"{sci[k]:.4f}"] for k in labels if k in sci]
+    print(format_table(["Imagine", "SCI"], rows))
     l1 = report["policy_l1"]
     print("policy validation L1 (eq. 8, action units):")
-    print(format_table(["before", "after"], [[f"{l1['before']:.4f}", f"{l1['after']:.4f}"]]))
+    header, cells = ["before", "after"], [f"{l1['before']:.4f}", f"{l1['after']:.4f}"]
+    if "film_only" in l1:
+        header.append("FiLM-only after")
+        cells.append(f"{l1['film_only']:.4f}")
+    print(format_table(header, [cells]))
     print(f"wrote {out}/report.json")

@@ -20,8 +20,15 @@ Two samplers give the same result (up to float rounding) from the same noise:
 Ablations (DESIGN.md §3) act here as follows: ``no_anchor`` / ``no_memory`` through alpha's
 bounds (see :mod:`lifd.imagine.fusion`); ``no_cfg`` sets the default guidance weight to 0 and
 skips the unconditional pass (training keeps condition dropout); ``film_only`` replaces the flow
-by :class:`~lifd.imagine.flow.FilmReadout`: ``loss`` is the readout's MSE to ``S*_t`` and
-``sample`` returns the readout (steps, guidance and noise do not apply).
+by :class:`~lifd.imagine.flow.FilmReadout`: ``sample`` returns the readout (steps, guidance and
+noise do not apply), :meth:`Imagine.film_scene` the same with gradient, and there is no ``loss``.
+Our reading of the paper's FiLM-only ("removes generative completion, passing the deterministic
+representation directly to scene readout and control"): no completion objective toward the
+teacher at all; memory, fusion and readout learn from the policy's loss (stage 4 under Staged,
+the joint objective without its RF term under Joint), and the target statistics stay the
+identity, so its tokens are in a space of their own. An earlier reading regressed the readout
+on ``S*_t`` (MSE): the conditional mean, which on SCI no sampler can beat, so the comparison the
+paper draws (its Table II: FiLM-only SCI 0.62 against 0.14) could not appear.
 
 Target scaling (ours; the paper is silent): the flow runs on ``(S* - mu) / sigma`` with ``mu``
 the (M, d) mean of the training targets and ``sigma`` one scalar, their spread around it
@@ -46,7 +53,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
 from lifd.config import LifdConfig
@@ -215,7 +221,7 @@ class Imagine(nn.Module):
         ``S* - X_0``; in training mode each sample's condition is dropped with probability
         ``p_drop``. With ``imagine.flow_draws`` K > 1 (and neither ``u`` nor ``noise`` given)
         each target gets K independent draws of ``u``, ``X_0`` and the dropout, and the loss is
-        their mean. FiLM-only: MSE of the readout to ``S*``.
+        their mean. FiLM-only has none (:class:`InvalidInputError`).
 
         Args:
             lst: (B, N, d) current LST ``T_t``.
@@ -235,10 +241,12 @@ class Imagine(nn.Module):
         check_tokens(
             "target", target, tokens=self.num_scene_tokens, dim=self.dim, batch=b, tokens_symbol="M"
         )
+        if self.dit is None:
+            raise InvalidInputError(
+                "the film_only ablation has no completion loss: its readout learns from the "
+                "policy's loss (lifd train policy, staged or joint)"
+            )
         target = self.to_flow_space(target)
-        if self.readout is not None:
-            return F.mse_loss(self._film_readout(lst, readout), target)
-        assert self.dit is not None
         device = lst.device
         draws = self.config.imagine.flow_draws
         if draws > 1 and u is None and noise is None:
@@ -406,6 +414,20 @@ class Imagine(nn.Module):
         temb = self.time(u)
         out: Tensor = self.dit(x, temb, self.fusion(context.lst, context.readout, u, temb))
         return out
+
+    def film_scene(self, context: ImagineContext) -> Tensor:
+        """The FiLM-only scene tokens with gradient (what :meth:`sample` returns without it).
+
+        Args:
+            context: the observation's context from :meth:`step`.
+
+        Returns:
+            (B, M, d) the readout of the fused condition, mapped by the target statistics.
+        """
+        self._check_context(context)
+        if self.readout is None:
+            raise InvalidInputError("film_scene needs the film_only ablation (it has a readout)")
+        return self.from_flow_space(self._film_readout(context.lst, context.readout))
 
     # ------------------------------------------------------------------------------------------
 

@@ -6,12 +6,17 @@ E and the teacher are frozen, so the LST of every frame and ``S*_t`` of every tr
 come from caches (:mod:`lifd.train.cache`). Each optimiser step draws B windows of T steps
 (truncated BPTT): the memory starts at zero, runs ``m_t = GRU(T_t, m_{t-1})`` over the window
 with gradients through time, and at every step that has a teacher target the RF loss of eq. 6
-(or, under ``ablation.film_only``, the readout's MSE) is taken toward ``S*_t``; the window's loss
-is the mean over its target steps.
+is taken toward ``S*_t``; the window's loss is the mean over its target steps. The FiLM-only
+ablation has no completion objective (:mod:`lifd.imagine.model`): this stage refuses it, and
+stage 4 trains its readout (:func:`lifd.train.policy.train_policy`).
 
 Held-out episodes are scored before and after: the loss on fixed draws and the SCI of sampled
 ``Ŝ_t`` against ``S*_t`` (through :mod:`lifd.sci`, the Rust core), memory carried from each
-episode's first step as deployed.
+episode's first step as deployed. "Before" is the untrained flow with the training statistics
+set (:mod:`lifd.imagine.model`): the targets' mean alone already brings its SCI close to the
+trained one's, because the teacher's tokens share a large mean and cosine SCI weighs it; so
+``before["sci_fresh"]`` also scores the Imagine before anything was set, what an Imagine that
+never saw the teacher's targets gives.
 
 Output folder: ``metrics.jsonl``, ``tb/``, ``ckpt-*/`` (resumable), ``imagine.safetensors``,
 ``config.yaml``, ``report.json``.
@@ -32,7 +37,7 @@ from torch import Tensor, nn
 
 from lifd.config import LifdConfig
 from lifd.config import save as save_config
-from lifd.errors import InvalidInputError
+from lifd.errors import ConfigError, InvalidInputError
 from lifd.imagine.model import Imagine, ImagineContext
 from lifd.sci import scene_contradiction
 from lifd.train.checkpoint import save_tensors_atomic
@@ -149,8 +154,8 @@ def evaluate_imagine(
     Returns:
         ``sci``: SCI of ``Ŝ_t`` against ``S*_t`` (Hungarian-matched cosine, eq. 19) over the
         target steps ``t >= warmup`` (default ``sci.warmup``; all target steps when none is that
-        late), pooled over episodes; ``loss``: the completion loss with fixed noise and ``u``;
-        ``targets``: how many steps were scored.
+        late), pooled over episodes; ``loss``: the completion loss with fixed noise and ``u``
+        (not under ``film_only``, which has none); ``targets``: how many steps were scored.
     """
     was = imagine.training
     imagine.eval()
@@ -171,10 +176,9 @@ def evaluate_imagine(
         gen_tokens.append(imagine.sample(sub, steps, generator=gen))
         teacher_tokens.append(batch.target[sel, t])
         late.append(torch.full((int(sel.sum()),), t >= warm))
-        losses.append(
-            float(imagine.loss(sub.lst, sub.readout, batch.target[sel, t], generator=gen))
-            * int(sel.sum())
-        )
+        if not imagine.film_only:
+            loss = imagine.loss(sub.lst, sub.readout, batch.target[sel, t], generator=gen)
+            losses.append(float(loss) * int(sel.sum()))
     imagine.train(was)
     if not gen_tokens:
         raise InvalidInputError("the held-out episodes have no step with a teacher target")
@@ -184,8 +188,10 @@ def evaluate_imagine(
     if keep.any():
         g, s = g[keep], s[keep]
     sci = scene_contradiction(g, s, warmup=0).sci
-    count = sum(len(x) for x in teacher_tokens)
-    return {"sci": sci, "loss": sum(losses) / count, "targets": float(len(g))}
+    scores = {"sci": sci, "targets": float(len(g))}
+    if losses:
+        scores["loss"] = sum(losses) / sum(len(x) for x in teacher_tokens)
+    return scores
 
 
 def train_imagine(
@@ -231,7 +237,15 @@ def train_imagine(
 
     Returns:
         An :class:`ImagineRun`.
+
+    Raises:
+        ConfigError: under ``ablation.film_only`` (no completion objective to train).
     """
+    if config.ablation.film_only:
+        raise ConfigError(
+            "ablation.film_only has no completion objective: its readout learns from the "
+            "policy's loss, so train it with `lifd train policy` (or staged, or joint)"
+        )
     started = time.perf_counter()
     run = setup_run(
         config,
@@ -252,10 +266,13 @@ def train_imagine(
     steps, batch_size, window = run.steps, run.batch_size, run.window
     data = TrainData(caches.frames, caches.targets, held_out=held_out, seed=config.train.seed)
     imagine = fresh_imagine(config).to(where.device).train()
+    held = scored_episodes(data)
+    fresh = evaluate_imagine(imagine, data, held)["sci"] if evaluate else None
     imagine.set_target_statistics(data.train_targets())
     imagine.set_condition_statistics(data.train_lst())
-    held = scored_episodes(data)
     before = evaluate_imagine(imagine, data, held) if evaluate else {}
+    if fresh is not None:
+        before["sci_fresh"] = fresh
     result = train_loop(
         config=config,
         objective=ImagineObjective(imagine),
@@ -266,7 +283,7 @@ def train_imagine(
         steps=steps,
         out=out,
         where=where,
-        desc="imagine" + (" (film-only)" if config.ablation.film_only else ""),
+        desc="imagine",
         state={"before": before},
         resume=resume,
         checkpoint_every=checkpoint_every,
@@ -280,7 +297,6 @@ def train_imagine(
     if where.is_main:
         save_tensors_atomic(imagine.state_dict(), out / "imagine.safetensors")
         save_config(config, out / "config.yaml")
-        extra = {"film_only": config.ablation.film_only}
-        report = run_report(run, result, extra, before, after, rate, seconds)
+        report = run_report(run, result, {}, before, after, rate, seconds)
         (out / "report.json").write_text(json.dumps(report, indent=1))
     return ImagineRun(out, steps, before, after, seconds, rate, result.resumed_from, imagine)

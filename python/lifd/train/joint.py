@@ -17,8 +17,10 @@ Our readings, where the paper leaves the coupling open:
   windows (S = B), with subsets of the scheduled curriculum size k.
 - The policy reads a one-step completion ``Ŝ_t = X_0 + v_theta(X_0, 0, C_t(0))`` (one Euler
   step of the conditional field from noise, J = 1), which keeps the policy's gradient flowing
-  into the flow and the memory; the deployed policy still integrates J steps. Under
-  ``film_only`` the readout is the scene (also with gradient).
+  into the flow and the memory; the deployed policy still integrates J steps.
+- Under ``film_only`` (no completion objective, :mod:`lifd.imagine.model`) the RF term is absent
+  (``rf`` logs 0): the readout's scene, with gradient, feeds the policy, so memory, fusion and
+  readout learn from the policy's loss alone.
 
 Held-out scores at the end: the teacher's agreement and collapse metrics, Imagine's SCI against
 the trained teacher's targets and the policy's L1 on scenes sampled with J = ``scene_steps``.
@@ -45,7 +47,6 @@ from lifd.config import LifdConfig
 from lifd.config import save as save_config
 from lifd.do.policy import chunk_loss
 from lifd.errors import InvalidInputError
-from lifd.imagine.flow import FILM_ONLY_U
 from lifd.imagine.model import Imagine, ImagineContext
 from lifd.look.teacher import Teacher, curriculum_level, ema_beta, sample_subsets
 from lifd.train.cache import build_scenes, build_targets, module_fingerprint
@@ -134,7 +135,7 @@ class JointObjective(nn.Module):
         b, t = win.lst.shape[:2]
         m, d = imagine.num_scene_tokens, imagine.dim
         target = win.lst.new_zeros(b, t, m, d)
-        if batch.target_views.shape[0]:
+        if batch.target_views.shape[0] and not imagine.film_only:
             target[batch.target_mask] = teacher.targets(batch.target_views).to(target.dtype)
         memory: Tensor | None = None
         rf: Tensor = win.lst.new_zeros(())
@@ -143,7 +144,7 @@ class JointObjective(nn.Module):
         for i in range(t):
             memory, ctx = imagine.step(win.lst[:, i], memory)
             sel = batch.target_mask[:, i]
-            n = int(sel.sum())
+            n = 0 if imagine.film_only else int(sel.sum())
             if n:
                 part = imagine.loss(
                     ctx.lst[sel], ctx.readout[sel], target[sel, i], generator=generator
@@ -178,11 +179,7 @@ def _one_step_scene(imagine: Imagine, ctx: ImagineContext, generator: torch.Gene
     """``X_0 + v(X_0, 0, C_t(0))`` (one conditional Euler step), or the FiLM-only readout."""
     b = ctx.lst.shape[0]
     if imagine.film_only:
-        assert imagine.readout is not None
-        u = torch.full((b,), FILM_ONLY_U, device=ctx.lst.device, dtype=ctx.lst.dtype)
-        temb = imagine.time(u)
-        out: Tensor = imagine.readout(temb[:1], imagine.fusion(ctx.lst, ctx.readout, u, temb))
-        return imagine.from_flow_space(out)
+        return imagine.film_scene(ctx)
     shape = (b, imagine.num_scene_tokens, imagine.dim)
     x0 = torch.randn(shape, generator=generator, device=ctx.lst.device, dtype=ctx.lst.dtype)
     u0 = torch.zeros(b, device=ctx.lst.device, dtype=ctx.lst.dtype)

@@ -18,6 +18,14 @@ standard deviation (:class:`~lifd.train.windows.Normalizer`), saved with the wei
 Held-out episodes are scored before and after: the L1 term of eq. 8 in the actions' own units
 (the sum of absolute errors over the A components, mean over steps).
 
+Under ``ablation.film_only`` (no completion objective, :mod:`lifd.imagine.model`) Imagine is not
+frozen: its memory, fusion and readout train here with the slots and head. Each window runs the
+memory from zero over its T steps (truncated BPTT, as stage 3) and the readout's scene of every
+step, with gradient, feeds Focus; the cached scenes of the untrained readout give only the
+slots' standardisation and the "before" score, and the trained readout's scenes are cached again
+for the "after" score. Both scores then carry ``sci``, the readout's SCI against the teacher,
+and the folder also holds the trained ``imagine.safetensors``.
+
 Output folder: ``metrics.jsonl``, ``tb/``, ``ckpt-*/``, ``policy.safetensors`` (readout, head
 and normalisation), ``model/`` (the whole :class:`lifd.model.LifdModel`: E, teacher, Imagine,
 Focus, Do and the normalisation, for ``lifd eval``), ``config.yaml``, ``report.json``.
@@ -45,10 +53,13 @@ from lifd.do.policy import (
     make_policy_head,
     policy_loss,
 )
+from lifd.errors import InvalidInputError
 from lifd.focus.slots import SceneReadout, make_readout
+from lifd.imagine.model import Imagine
 from lifd.train.cache import build_scenes, module_fingerprint
 from lifd.train.checkpoint import save_tensors_atomic
 from lifd.train.distributed import Dist
+from lifd.train.imagine import evaluate_imagine
 from lifd.train.loop import train_loop
 from lifd.train.parts import (
     LanguageChoice,
@@ -61,7 +72,14 @@ from lifd.train.parts import (
 )
 from lifd.train.windows import Normalizer, TrainData, WindowBatch
 
-__all__ = ["PolicyObjective", "PolicyRun", "evaluate_policy", "fresh_policy", "train_policy"]
+__all__ = [
+    "PolicyObjective",
+    "PolicyRun",
+    "evaluate_policy",
+    "film_scenes",
+    "fresh_policy",
+    "train_policy",
+]
 
 
 @dataclass
@@ -206,18 +224,44 @@ def fresh_policy(config: LifdConfig, norm: Normalizer) -> PolicyParts:
     return PolicyParts(readout, head, norm, decoder)
 
 
-class PolicyObjective(nn.Module):
-    """Eq. 8 on normalised actions over windows of cached scenes, plus the slots' auxiliary loss.
+def film_scenes(imagine: Imagine, lst: Tensor) -> Tensor:
+    """FiLM-only scenes of windows with gradient, the memory from zero at each window's start.
 
-    The auxiliary reconstruction loss is weighted by ``reconstruction_weight`` (a module, for
-    DDP).
+    Args:
+        imagine: a ``film_only`` Imagine.
+        lst: (B, T, N, d) LST of the windows' frames.
+
+    Returns:
+        (B, T, M, d) :meth:`Imagine.film_scene` of every step.
+    """
+    memory: Tensor | None = None
+    scenes = []
+    for i in range(lst.shape[1]):
+        memory, ctx = imagine.step(lst[:, i], memory)
+        scenes.append(imagine.film_scene(ctx))
+    return torch.stack(scenes, dim=1)
+
+
+class PolicyObjective(nn.Module):
+    """Eq. 8 on normalised actions over windows of scenes, plus the slots' auxiliary loss.
+
+    The scenes are the windows' cached ``Ŝ_t``, or, given a FiLM-only ``imagine``, its
+    :func:`film_scenes` of the windows' LST (trained through). The auxiliary reconstruction loss
+    is weighted by ``reconstruction_weight`` (a module, for DDP).
     """
 
     def __init__(
-        self, parts: PolicyParts, lambda_tv: float, reconstruction_weight: float = 0.0
+        self,
+        parts: PolicyParts,
+        lambda_tv: float,
+        reconstruction_weight: float = 0.0,
+        imagine: Imagine | None = None,
     ) -> None:
         super().__init__()
+        if imagine is not None and not imagine.film_only:
+            raise InvalidInputError("only a film_only Imagine trains through the policy's loss")
         self.parts = parts
+        self.imagine = imagine
         self.lambda_tv = lambda_tv
         self.reconstruction_weight = reconstruction_weight
 
@@ -225,11 +269,15 @@ class PolicyObjective(nn.Module):
         self, batch: WindowBatch, generator: torch.Generator
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """``(total, {"l1", "smooth", "gripper", "recon"})`` of one batch of windows."""
-        assert batch.scene is not None
         assert batch.future is not None
         assert batch.future_valid is not None
+        if self.imagine is not None:
+            scene = film_scenes(self.imagine, batch.lst)
+        else:
+            assert batch.scene is not None
+            scene = batch.scene
         pred, recon = self.parts.predict_and_reconstruct(
-            batch.scene, batch.proprio, batch.language, generator
+            scene, batch.proprio, batch.language, generator
         )
         loss = chunk_loss(
             pred,
@@ -296,13 +344,16 @@ def train_policy(
 ) -> PolicyRun:
     """Train slots and policy on scenes from the frozen Imagine; write the run folder.
 
+    Under ``ablation.film_only`` the FiLM-only Imagine trains with them (module docstring).
+
     Args:
         config: the whole config (``focus``, ``policy``, ``ablation.no_slots``, ``train``).
         store: the demo store.
         out_dir: run folder (resumed when ``resume``).
         encoder_path: stage-1 ``encoder.safetensors`` (None: unadapted E).
         teacher_path: stage-2 ``teacher.safetensors`` (only part of the cache key here).
-        imagine_path: stage-3 ``imagine.safetensors`` (None: an untrained Imagine).
+        imagine_path: stage-3 ``imagine.safetensors`` (None: an untrained Imagine; under
+            ``film_only`` its start, LST statistics set from the training frames).
         cache_dir: feature caches (default ``<out_dir>/cache``).
         steps: optimiser steps (default ``train.steps``).
         batch_size: windows per step and rank (default ``train.batch_size``).
@@ -339,54 +390,77 @@ def train_policy(
     steps, batch_size, window = run.steps, run.batch_size, run.window
     encoder, teacher = run.encoder, run.teacher
     assert teacher is not None
-    imagine = fresh_imagine(config)
+    film = config.ablation.film_only
+    imagine = fresh_imagine(config).to(where.device)
     if imagine_path is not None:
         load_module(imagine, imagine_path, "Imagine")
+    elif film:
+        lst = TrainData(caches.frames, held_out=held_out, seed=config.train.seed).train_lst()
+        imagine.set_condition_statistics(lst)
     imagine.requires_grad_(False)
-    imagine.to(where.device).eval()
-    key = module_fingerprint(imagine)
 
-    def scenes() -> Path:
-        return build_scenes(
+    def policy_data() -> TrainData:
+        """The windows with the current Imagine's cached scenes (built on rank 0 first)."""
+        imagine.eval()
+        key = module_fingerprint(imagine)
+
+        def scenes() -> Path:
+            return build_scenes(
+                caches.frames,
+                imagine,
+                key,
+                steps=scene_steps,
+                seed=config.train.seed,
+                progress=progress and where.is_main,
+            )
+
+        if where.is_main:
+            scene_dir = scenes()
+            where.barrier()
+        else:
+            where.barrier()
+            scene_dir = scenes()
+        data = TrainData(
             caches.frames,
-            imagine,
-            key,
-            steps=scene_steps,
+            caches.targets,
+            scene_dir,
+            held_out=held_out,
             seed=config.train.seed,
-            progress=progress and where.is_main,
+            **chunking(config),
         )
+        return data
 
-    if where.is_main:
-        scene_dir = scenes()
-        where.barrier()
-    else:
-        where.barrier()
-        scene_dir = scenes()
-    data = TrainData(
-        caches.frames,
-        caches.targets,
-        scene_dir,
-        held_out=held_out,
-        seed=config.train.seed,
-        **chunking(config),
-    )
+    def score(data: TrainData) -> dict[str, float]:
+        scores = evaluate_policy(parts, data, held)
+        if film:
+            scores["sci"] = evaluate_imagine(imagine, data, held, steps=scene_steps)["sci"]
+        return scores
+
+    data = policy_data()
     parts = fresh_policy(config, data.normalizer()).to(where.device).train()
     parts.readout.set_scene_statistics(data.train_scenes())
     held = scored_episodes(data)
-    before = evaluate_policy(parts, data, held)
+    before = score(data)
+    trained: nn.Module = parts
+    if film:
+        imagine.requires_grad_(True).train()
+        trained = nn.ModuleDict({"policy": parts, "imagine": imagine})
     result = train_loop(
         config=config,
         objective=PolicyObjective(
-            parts, config.policy.lambda_tv, config.focus.reconstruction_weight
+            parts,
+            config.policy.lambda_tv,
+            config.focus.reconstruction_weight,
+            imagine if film else None,
         ),
-        trained=parts,
-        params=[p for p in parts.parameters() if p.requires_grad],
+        trained=trained,
+        params=[p for p in trained.parameters() if p.requires_grad],
         batches=lambda s: data.sample(batch_size, window, s, where.rank).to(where.device),
         batch_size=batch_size,
         steps=steps,
         out=out,
         where=where,
-        desc="policy",
+        desc="policy" + (" (film-only)" if film else ""),
         state={"before": before},
         resume=resume,
         checkpoint_every=checkpoint_every,
@@ -394,11 +468,14 @@ def train_policy(
         stop_after=stop_after,
     )
     before = result.state.get("before", before)
-    after = evaluate_policy(parts, data, held)
+    imagine.requires_grad_(False)
+    after = score(policy_data() if film else data)
     seconds = time.perf_counter() - started
     rate = result.samples / max(result.seconds, 1e-9)
     if where.is_main:
         save_tensors_atomic(parts.state_dict(), out / "policy.safetensors")
+        if film:
+            save_tensors_atomic(imagine.state_dict(), out / "imagine.safetensors")
         export_model(
             config,
             out / "model",
@@ -410,7 +487,7 @@ def train_policy(
             norm=parts.normalizer,
         )
         save_config(config, out / "config.yaml")
-        extra = {"scene_steps": scene_steps}
+        extra = {"scene_steps": scene_steps, "film_only": film}
         report = run_report(run, result, extra, before, after, rate, seconds)
         (out / "report.json").write_text(json.dumps(report, indent=1))
     return PolicyRun(out, steps, before, after, seconds, rate, result.resumed_from)

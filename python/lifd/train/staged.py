@@ -3,16 +3,21 @@
 1. **look** (:func:`lifd.train.look.train_look`): LoRA + heads on multi-view geometry.
 2. **teacher** (:func:`lifd.train.teacher.train_teacher`) on the demo store's training views,
    encoded by the stage-1 encoder (held-out episodes' views score it).
-3. **imagine** (:func:`lifd.train.imagine.train_imagine`) toward the frozen teacher's targets;
-   the FiLM-only ablation is trained the same number of steps beside it, for the comparison.
-4. **policy** (:func:`lifd.train.policy.train_policy`) on scenes of the frozen Imagine.
+3. **imagine** (:func:`lifd.train.imagine.train_imagine`) toward the frozen teacher's targets.
+4. **policy** (:func:`lifd.train.policy.train_policy`) on scenes of the frozen Imagine; for the
+   comparison, the FiLM-only ablation's stage 4 runs beside it the same number of steps (it has
+   no stage 3: its readout learns from the policy's loss, :mod:`lifd.imagine.model`).
 
 Every stage writes its own folder under the run (``look/``, ``teacher/``, ``imagine/``,
-``imagine-film-only/``, ``policy/``) and is resumed there; the feature caches are shared in
+``policy/``, ``policy-film-only/``) and is resumed there; the feature caches are shared in
 ``cache/``. The run's ``report.json`` (printed by the CLI) holds the proof numbers on held-out
 episodes: the teacher's two-subset disagreement and collapse metrics before and after, the SCI of
-generated tokens against the teacher for an untrained Imagine, the FiLM-only ablation and the
-trained Imagine, and the policy's validation L1 before and after.
+generated tokens against the teacher for an untrained Imagine (``untrained``: nothing set;
+``statistics_only``: the untrained flow in the targets' scaled space,
+:func:`lifd.train.imagine.train_imagine`), the FiLM-only ablation and the trained Imagine, and
+the policy's validation L1 before and after (and the FiLM-only policy's).
+A run whose own config is ``ablation.film_only`` skips stage 3 and the comparison: its report's
+``sci`` holds ``untrained`` and ``film_only`` (its readout before and after stage 4).
 """
 
 from __future__ import annotations
@@ -44,8 +49,10 @@ class StagedRun:
 
     Attributes:
         out_dir: the run folder.
-        report: ``teacher`` (before/after metrics), ``sci`` (untrained, film_only, trained),
-            ``policy_l1`` (before, after), ``stages`` (per-stage seconds and samples/s).
+        report: ``teacher`` (before/after metrics), ``sci`` (untrained, statistics_only,
+            film_only, trained),
+            ``policy_l1`` (before, after, film_only), ``stages`` (per-stage seconds and
+            samples/s).
         seconds: wall time.
     """
 
@@ -170,19 +177,44 @@ def train_staged(
         "progress": progress,
         "where": where,
     }
-    irun = train_imagine(config, store, out / "imagine", **common)
-    film = apply_overrides(config, ["ablation.film_only=true"])
-    frun = train_imagine(film, store, out / "imagine-film-only", **common)
-    prun = train_policy(
+    runs: dict[str, Any] = {}
+    film = config.ablation.film_only
+    if not film:
+        runs["imagine"] = train_imagine(config, store, out / "imagine", **common)
+    runs["policy"] = prun = train_policy(
         config,
         store,
         out / "policy",
-        imagine_path=out / "imagine" / "imagine.safetensors",
+        imagine_path=None if film else out / "imagine" / "imagine.safetensors",
         scene_steps=scene_steps,
         **common,
     )
-    for name, r in (("imagine", irun), ("imagine_film_only", frun), ("policy", prun)):
+    if not film:
+        runs["policy_film_only"] = train_policy(
+            apply_overrides(config, ["ablation.film_only=true"]),
+            store,
+            out / "policy-film-only",
+            scene_steps=scene_steps,
+            **common,
+        )
+    for name, r in runs.items():
         stages[name] = {"seconds": r.seconds, "samples_per_s": r.samples_per_s}
+    if film:
+        sci = {"untrained": prun.before["sci"], "film_only": prun.after["sci"]}
+        policy_l1 = {"before": prun.before["l1"], "after": prun.after["l1"]}
+    else:
+        irun, frun = runs["imagine"], runs["policy_film_only"]
+        sci = {
+            "untrained": irun.before["sci_fresh"],
+            "statistics_only": irun.before["sci"],
+            "film_only": frun.after["sci"],
+            "trained": irun.after["sci"],
+        }
+        policy_l1 = {
+            "before": prun.before["l1"],
+            "after": prun.after["l1"],
+            "film_only": frun.after["l1"],
+        }
 
     report: dict[str, Any] = {}
     if where.is_main:
@@ -194,12 +226,8 @@ def train_staged(
                 "held_out": len(data.held_out_episodes),
             },
             "teacher": teacher_report,
-            "sci": {
-                "untrained": irun.before["sci"],
-                "film_only": frun.after["sci"],
-                "trained": irun.after["sci"],
-            },
-            "policy_l1": {"before": prun.before["l1"], "after": prun.after["l1"]},
+            "sci": sci,
+            "policy_l1": policy_l1,
             "stages": stages,
             "seconds": time.perf_counter() - started,
         }
