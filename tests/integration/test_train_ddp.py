@@ -1,4 +1,4 @@
-"""DDP under torchrun: two gloo processes train Imagine with averaged gradients, rank 0 writes."""
+"""DDP under torchrun: two gloo processes train with averaged gradients, rank 0 writes."""
 
 from __future__ import annotations
 
@@ -70,3 +70,56 @@ def test_two_gloo_processes_stay_in_step_and_only_rank_zero_writes(tmp_path):
     assert report["world_size"] == 2
     rows = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["step"] for x in rows] == [1, 2, 3]  # one writer, no duplicates
+
+
+STAGED = textwrap.dedent(
+    """
+    import sys
+
+    from lifd.config import apply_overrides, preset
+    from lifd.train.distributed import init_from_env, shutdown
+    from lifd.train.fixture import SMALL_OVERRIDES
+    from lifd.train.joint import train_joint
+    from lifd.train.staged import train_staged
+
+    cfg = apply_overrides(preset("tiny"), list(SMALL_OVERRIDES))
+    where = init_from_env(device="cpu")
+    train_staged(
+        cfg, sys.argv[1], sys.argv[2], steps=3, look_steps=0, batch_size=2, window=3,
+        language="hashed", progress=False, where=where,
+    )
+    train_joint(
+        cfg, sys.argv[1], sys.argv[2] + "-joint", cache_dir=sys.argv[2] + "/cache", steps=3,
+        batch_size=2, window=3, language="hashed", progress=False, where=where,
+    )
+    shutdown()
+    """
+)
+
+
+def test_staged_and_joint_under_torchrun_train_their_recurrent_stages_on_both_ranks(tmp_path):
+    store = synthetic_demo_store(tmp_path / "demos", episodes=4, steps=6)
+    script = tmp_path / "staged.py"
+    script.write_text(STAGED)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
+    done = subprocess.run(
+        [*cmd, str(script), str(store), str(tmp_path / "run")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr[-4000:]
+    run = tmp_path / "run"
+    # The teacher runs on rank 0 alone; Imagine, the policy and FiLM-only's policy (which trains
+    # its Imagine through the policy's loss) on both.
+    for stage in ("imagine", "policy", "policy-film-only"):
+        assert json.loads((run / stage / "report.json").read_text())["world_size"] == 2, stage
+    report = json.loads((run / "report.json").read_text())
+    assert set(report["sci"]) == {"untrained", "statistics_only", "film_only", "trained"}
+    assert (run / "policy-film-only" / "imagine.safetensors").is_file()
+    joint = json.loads((tmp_path / "run-joint" / "report.json").read_text())
+    assert joint["world_size"] == 2
+    assert (tmp_path / "run-joint" / "model" / "model.safetensors").is_file()
