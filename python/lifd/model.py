@@ -361,6 +361,18 @@ class LifdModel(nn.Module):
     # Checkpoints
     # ------------------------------------------------------------------------------------------
 
+    def merge_adapters(self) -> None:
+        """Fold E's LoRA adapters into its weights, for inference (a no-op without adapters).
+
+        E is frozen in a LifdModel, so this changes its outputs by float rounding only (the tiny
+        preset: 1e-6) and makes it cost what the base encoder costs. Irreversible for this
+        object: :meth:`save` then refuses (``W + delta - delta`` would not give the weights
+        back bit for bit), and the adapters must not be trained (the hooks add nothing while
+        merged, :class:`lifd.layers.lora.LoRA`).
+        """
+        if self.encoder.lora is not None:
+            self.encoder.lora.merge()
+
     def save(self, directory: str | os.PathLike[str]) -> Path:
         """Write the model folder: weights, config and the checkpoint record, each atomically.
 
@@ -370,7 +382,16 @@ class LifdModel(nn.Module):
 
         Returns:
             The folder.
+
+        Raises:
+            InvalidInputError: E's adapters were merged (:meth:`merge_adapters`, which a
+                :class:`lifd.do.agent.LifdPolicy` does): save before building a policy.
         """
+        if self.encoder.lora is not None and self.encoder.lora.merged:
+            raise InvalidInputError(
+                "this model's encoder adapters are merged for inference (a LifdPolicy does "
+                "that): save the model before building a policy from it, or load it again"
+            )
         out = Path(directory)
         out.mkdir(parents=True, exist_ok=True)
         record = self._record()

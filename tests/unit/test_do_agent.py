@@ -354,3 +354,23 @@ def test_chunked_gripper_takes_the_level_nearest_the_weighted_mean(
     policy.reset()
     policy.ensemble_decay = 5.0  # the newest prediction dominates
     assert [float(policy.act(observation(i))[-1]) for i in range(3)][-1] == pytest.approx(0.0)
+
+
+def test_the_policy_folds_the_encoders_adapters_and_acts_as_the_unmerged_model():
+    trained = tiny_model()
+    assert trained.encoder.lora is not None
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for p in trained.encoder.lora.parameters():
+            p.copy_(torch.randn(p.shape, generator=g) * 0.05)
+    twin = tiny_model()
+    twin.load_state_dict(trained.state_dict())
+    image = torch.rand(1, 3, 112, 112, generator=g)
+    unmerged = twin.lst(image)
+    policy = make_policy(trained)
+    assert trained.encoder.lora.merged
+    torch.testing.assert_close(trained.lst(image), unmerged, atol=1e-5, rtol=1e-5)
+    assert not torch.equal(trained.lst(image), tiny_model().lst(image))  # the adapters count
+    policy.act(observation(0))
+    with pytest.raises(InvalidInputError, match="save the model before"):
+        trained.save(Path("unused"))

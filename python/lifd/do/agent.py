@@ -79,7 +79,11 @@ class LifdPolicy:
     """A LIFD model wrapped for closed-loop control, holding the memory ``m_t`` across steps.
 
     Args:
-        model: the trained model; it is moved to ``device`` and put in eval mode.
+        model: the trained model; it is moved to ``device`` and put in eval mode, and E's LoRA
+            adapters are folded into its weights (:meth:`LifdModel.merge_adapters`: the same
+            encoder up to float rounding, at the base model's cost; measured on the tiny preset,
+            2-core EPYC: 12.5-14.1 ms -> 8.8 ms per image). Build policies from a loaded model:
+            it can no longer be saved (the folder on disk is untouched).
         instruction: the task sentence, used when an observation carries none.
         steps: J Euler steps; None for ``imagine.euler_steps``. Settable later.
         cfg_weight: guidance weight w; None for the config's (0 under ``no_cfg``). Settable.
@@ -110,6 +114,7 @@ class LifdPolicy:
             raise InvalidInputError(f"sampler must be 'fast' or 'naive', got {sampler!r}")
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
+        model.merge_adapters()
         self.config = model.config
         self.coding = ActionCoding(model.config.policy)
         self.sampler: Sampler = sampler
