@@ -533,9 +533,14 @@ class PolicyConfig(ConfigSection):
     # exp(-ensemble_decay * i). 1 is eq. 7 as written: one action per step. 8 (ACT and
     # Diffusion Policy predict 8-100 steps ahead): on OM at the demo's scale the closest
     # approach of 10 matched rollouts fell from 7.4 to 4.9 cm (and 7.8 to 6.8 with the fixed
-    # put-down spot) against one action per step (December 2026).
+    # put-down spot) against one action per step (December 2026). ensemble_decay 1 (the
+    # newest prediction weighs 1, the one before 0.37, then 0.14, ...): on the demo's OM model
+    # (DART demos, which teach corrections) 25/60 matched episodes succeeded against 21/60
+    # with 0.01 (nearly the plain average of the last 8, whose lag damps the corrections);
+    # on 20 episodes 0.3 / 1 / 3 gave 9 / 11 / 7 clean and 10 / 12 / 11 under 30 % occlusion
+    # against 9 and 7 (December 25 2026).
     chunk: int = 8
-    ensemble_decay: float = 0.01
+    ensemble_decay: float = 1.0
 
     def _validate(self) -> None:
         self._require(len(self.hidden_sizes) > 0, "hidden_sizes", "must not be empty")
