@@ -47,14 +47,14 @@ WORKER = textwrap.dedent(
 )
 
 
-def test_two_gloo_processes_stay_in_step_and_only_rank_zero_writes(tmp_path):
-    store = synthetic_demo_store(tmp_path / "demos", episodes=4, steps=6)
+def torchrun(tmp_path, source: str, *args: object) -> None:
+    """Run ``source`` as a script in two gloo processes under torchrun; fail with its stderr."""
     script = tmp_path / "worker.py"
-    script.write_text(WORKER)
+    script.write_text(source)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
     done = subprocess.run(
-        [*cmd, str(script), str(store), str(tmp_path)],
+        [*cmd, str(script), *map(str, args)],
         env=env,
         capture_output=True,
         text=True,
@@ -62,6 +62,11 @@ def test_two_gloo_processes_stay_in_step_and_only_rank_zero_writes(tmp_path):
         check=False,
     )
     assert done.returncode == 0, done.stderr[-4000:]
+
+
+def test_two_gloo_processes_stay_in_step_and_only_rank_zero_writes(tmp_path):
+    store = synthetic_demo_store(tmp_path / "demos", episodes=4, steps=6)
+    torchrun(tmp_path, WORKER, store, tmp_path)
     ranks = [json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1)]
     assert [r["world"] for r in ranks] == [2, 2]
     assert all(r["equal"] for r in ranks)  # DDP kept both replicas identical
@@ -99,19 +104,7 @@ STAGED = textwrap.dedent(
 
 def test_staged_and_joint_under_torchrun_train_their_recurrent_stages_on_both_ranks(tmp_path):
     store = synthetic_demo_store(tmp_path / "demos", episodes=4, steps=6)
-    script = tmp_path / "staged.py"
-    script.write_text(STAGED)
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
-    done = subprocess.run(
-        [*cmd, str(script), str(store), str(tmp_path / "run")],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-        check=False,
-    )
-    assert done.returncode == 0, done.stderr[-4000:]
+    torchrun(tmp_path, STAGED, store, tmp_path / "run")
     run = tmp_path / "run"
     # The teacher runs on rank 0 alone; Imagine, the policy and FiLM-only's policy (which trains
     # its Imagine through the policy's loss) on both.

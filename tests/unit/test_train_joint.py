@@ -19,17 +19,16 @@ from lifd.train.windows import TrainData
 one_thread, cfg, store, cache = stage_fixtures("joint")
 
 
-def test_one_step_reaches_every_trained_part_and_not_the_ema(cfg, store, cache):
-    caches = prepare_caches(
-        cfg,
-        store,
-        cache,
-        frozen_encoder(cfg, None),
-        None,
-        language="hashed",
-        where=Dist(),
-        progress=False,
+def caches_of(cfg, store, cache):
+    """The frames and views caches of ``store`` under an unadapted E."""
+    encoder = frozen_encoder(cfg, None)
+    return prepare_caches(
+        cfg, store, cache, encoder, None, language="hashed", where=Dist(), progress=False
     )
+
+
+def test_one_step_reaches_every_trained_part_and_not_the_ema(cfg, store, cache):
+    caches = caches_of(cfg, store, cache)
     data = TrainData(caches.frames, held_out=0.25, seed=0, **chunking(cfg))
     views = data.view_lst(caches.views)
     parts = JointParts(
@@ -89,16 +88,7 @@ def test_film_only_joint_has_no_rf_term_and_trains_the_readout_by_the_policy(cfg
     from lifd.config import apply_overrides
 
     film = apply_overrides(cfg, ["ablation.film_only=true"])
-    caches = prepare_caches(
-        film,
-        store,
-        cache,
-        frozen_encoder(film, None),
-        None,
-        language="hashed",
-        where=Dist(),
-        progress=False,
-    )
+    caches = caches_of(film, store, cache)
     data = TrainData(caches.frames, held_out=0.25, seed=0, **chunking(film))
     parts = JointParts(
         Teacher(film.teacher, film.d), fresh_imagine(film), fresh_policy(film, data.normalizer())
