@@ -204,6 +204,21 @@ teacher 2.6, Imagine 2.5, policy 1.5, evaluation 2.8). Probes of the default mod
 beside the block in x onto the bowl's wall, 3.8 cm above the grasp height, closed, lifted,
 opened and tried again, three times, each time a little off; the policy now corrects
 sideways on the way down (0.8 cm at the first landing), which no demo showed before DART.
+
+December 25 (same machine, same model; only acting changes). Temporal ensembling weighed the
+8 predictions made for a step nearly alike (``policy.ensemble_decay`` 0.01), so a correction
+reached the arm averaged with seven older predictions. On the demo's 20 episodes, clean /
+under 30 % occlusion: decay 0.01 9 / 7, 0.3 9 / 10, 1 11 / 12, 3 7 / 11. On 60 matched
+episodes (`lifd eval`, 12 seeds x 5): decay 1 25/60 clean (41.7 ± 8.3 %) and 27/60 occluded
+(45 %), against 21/60 and 20/60 with 0.01; the closest approach 2.7 cm. Decay 1 (weights 1,
+0.37, 0.14, ...) is now the default. The guidance weight the scenes were trained with matters:
+acting with w = 0 instead of 1.5 gave 1/20 and 0/20, w = 3 7/20 and 9/20. 300 demos instead
+of 180 (decay 0.01): 6/20 and 7/20, no gain. E's LoRA adapters are folded into its weights
+for acting now (``LifdModel.merge_adapters``): the same 9/20 and 7/20 on the old default,
+the encoder 35 % faster per image. The default run (quiet machine, 10.2 min: data 1.0, teacher
+2.4, Imagine 2.6, policy 1.4, evaluation 2.6): lifd 11/20 (55 ± 21 %, 2.4 cm), under 30 %
+occlusion 12/20 (60 ± 22 %, 2.3 cm), random 2/20, hold 0/20, expert 20/20; the same episodes
+as the fork above (training is deterministic).
 """
 
 from __future__ import annotations
