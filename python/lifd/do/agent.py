@@ -81,9 +81,8 @@ class LifdPolicy:
     Args:
         model: the trained model; it is moved to ``device`` and put in eval mode, and E's LoRA
             adapters are folded into its weights (:meth:`LifdModel.merge_adapters`: the same
-            encoder up to float rounding, at the base model's cost; measured on the tiny preset,
-            2-core EPYC: 12.5-14.1 ms -> 8.8 ms per image). Build policies from a loaded model:
-            it can no longer be saved (the folder on disk is untouched).
+            encoder up to float rounding, at the base model's cost). Build policies from a
+            loaded model: it can no longer be saved (the folder on disk is untouched).
         instruction: the task sentence, used when an observation carries none.
         steps: J Euler steps; None for ``imagine.euler_steps``. Settable later.
         cfg_weight: guidance weight w; None for the config's (0 under ``no_cfg``). Settable.

@@ -50,9 +50,8 @@ class StagedRun:
     Attributes:
         out_dir: the run folder.
         report: ``teacher`` (before/after metrics), ``sci`` (untrained, statistics_only,
-            film_only, trained),
-            ``policy_l1`` (before, after, film_only), ``stages`` (per-stage seconds and
-            samples/s).
+            film_only, trained), ``policy_l1`` (before, after, film_only), ``stages``
+            (per-stage seconds and samples/s).
         seconds: wall time.
     """
 
