@@ -30,9 +30,9 @@ import numpy as np
 import torch
 
 from lifd.config import preset
-from lifd.do.agent import LifdPolicy
 from lifd.do.language import LanguageEncoder
 from lifd.model import LifdModel
+from lifd.policy.agent import LifdPolicy
 
 
 def machine() -> str:

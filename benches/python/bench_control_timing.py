@@ -15,7 +15,7 @@ Python thread spinning with the GIL), and runs in turn, ``--seconds`` each (defa
   thread (printed as "not available yet" when the module does not import).
 
 The simulator stamps every output (state) package it sends and every input package it reads
-(``lifd.control.sim_timing``): command latency is, for each state package, the delay until the
+(``lifd.sim.timing``): command latency is, for each state package, the delay until the
 next command arrives; a period without a command is a state package that got none; sequence
 echo loss counts sequence numbers (our protocol's ``input_int_register_24``) the controller
 never consumed (ur_rtde sends none: n/a). The issue's targets (issue 4): p99 < 2 ms and max
@@ -443,7 +443,7 @@ def run_case(name: str, seconds: float, spin: bool, rt_priority: int = 0) -> dic
 
 def sim_side(report: dict[str, Any], window: list[float]) -> dict[str, Any] | None:
     """The summary of the session that commanded most in ``window``."""
-    from lifd.control import sim_timing
+    from lifd.sim import timing as sim_timing
 
     best = None
     for s in report["sessions"]:

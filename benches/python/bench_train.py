@@ -31,7 +31,8 @@ from torch import Tensor, nn
 from lifd.config import preset
 from lifd.data.store import EpisodeStore
 from lifd.imagine.model import ImagineContext
-from lifd.train.cache import build_scenes, images_to_tensor, module_fingerprint
+from lifd.look.images import images_to_tensor
+from lifd.train.cache import build_scenes, module_fingerprint
 from lifd.train.distributed import Dist
 from lifd.train.fixture import synthetic_demo_store
 from lifd.train.imagine import ImagineObjective

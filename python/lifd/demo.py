@@ -423,9 +423,9 @@ class DemoPolicy:
     def __call__(self, env: object) -> Any:  # noqa: ANN401 - a lifd.eval.policies.Policy
         """The policy for one environment (noise seeded; re-seeded at every reset)."""
         del env
-        from lifd.do.agent import LifdPolicy
         from lifd.do.language import LanguageEncoder
-        from lifd.eval.checkpoint import load_model
+        from lifd.policy.agent import LifdPolicy
+        from lifd.policy.checkpoint import load_model
 
         model = load_model(self.model)
         backend: Any = self.language
@@ -718,12 +718,12 @@ def phase_model(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
 
 def phase_eval(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
     """Closed-loop rollouts with matched seeds: the policy, the expert, the two baselines."""
-    from lifd.eval.checkpoint import CheckpointTeacher
     from lifd.eval.envs import EnvSpec
     from lifd.eval.policies import PolicySpec
     from lifd.eval.report import summarize
     from lifd.eval.rollout import Perturbation
     from lifd.eval.runner import evaluate
+    from lifd.policy.checkpoint import CheckpointTeacher
 
     del cfg
     size = s.config.encoder.image_size

@@ -28,7 +28,7 @@ Our readings, where the brief and the paper leave room:
   ``(P_t - proprio_mean) / proprio_std`` and the head predicts ``(A_t - action_mean) /
   action_std``. The four statistics are buffers (identity until the trainer sets them with
   :meth:`LifdModel.set_normalization`) and are saved with the weights; the stateful policy
-  (:class:`lifd.do.agent.LifdPolicy`) applies them around :meth:`LifdModel.act_from_scene`.
+  (:class:`lifd.policy.agent.LifdPolicy`) applies them around :meth:`LifdModel.act_from_scene`.
 
 A checkpoint is a folder: ``model.safetensors`` (the whole state dict, normalisation included),
 ``config.yaml`` and ``lifd_checkpoint.json`` (format version, preset, lifd version, widths).
@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal, get_args
@@ -56,11 +55,11 @@ from lifd.config import load as load_config
 from lifd.config import save as save_config
 from lifd.do.policy import PolicyHead, make_policy_head
 from lifd.errors import CheckpointError, ConfigError, InvalidInputError, NonFiniteError, ShapeError
+from lifd.files import save_tensors_atomic, write_text_atomic
 from lifd.focus.slots import FocusOutput, SceneReadout, make_readout
 from lifd.imagine.model import Imagine
 from lifd.look.encoder import LookEncoder
 from lifd.look.teacher import Teacher
-from lifd.train.checkpoint import save_tensors_atomic
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -385,7 +384,7 @@ class LifdModel(nn.Module):
 
         Raises:
             InvalidInputError: E's adapters were merged (:meth:`merge_adapters`, which a
-                :class:`lifd.do.agent.LifdPolicy` does): save before building a policy.
+                :class:`lifd.policy.agent.LifdPolicy` does): save before building a policy.
         """
         if self.encoder.lora is not None and self.encoder.lora.merged:
             raise InvalidInputError(
@@ -476,16 +475,7 @@ class LifdModel(nn.Module):
 
 
 def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(json.dumps(data, indent=1) + "\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_text_atomic(path, json.dumps(data, indent=1) + "\n")
 
 
 def _read_record(folder: Path) -> dict[str, Any]:

@@ -287,8 +287,8 @@ def test_a_checkpoint_runs_through_deploy(sim, tmp_path):
 
 
 def test_the_loop_reads_the_gripper_opening_from_its_register(sim):
+    from lifd.control.registers import GRIPPER_REGISTER
     from lifd.control.robot import UR5eController
-    from lifd.control.sim_task import GRIPPER_REGISTER
     from lifd.deploy.gripper import RtdeGripper
 
     kw = {

@@ -29,10 +29,11 @@ pytest.importorskip("mujoco")
 
 from lifd.control import rtde_wire as w
 from lifd.control.rtde_wire import PackageType as T
-from lifd.control.sim_controller import ControllerConfig
-from lifd.control.sim_server import FaultConfig, ServerConfig, SimServer
-from lifd.control.sim_state import CB3, RuntimeState
 from lifd.envs.ur5e import model as ur5e
+from lifd.sim.controller import ControllerConfig
+from lifd.sim.faults import FaultConfig
+from lifd.sim.server import ServerConfig, SimServer
+from lifd.sim.state import CB3, RuntimeState
 
 pytestmark = pytest.mark.robot
 

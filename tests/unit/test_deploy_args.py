@@ -10,10 +10,11 @@ import pytest
 
 from lifd.cli.main import main
 from lifd.deploy.camera import CameraError, fit_image, open_camera
-from lifd.deploy.policies import HoldStill, build_policy, check_checkpoint
+from lifd.deploy.policies import build_policy, check_checkpoint
 from lifd.deploy.runner import DeployConfig
 from lifd.errors import CheckpointError, ConfigError
 from lifd.model import CHECKPOINT_FORMAT, CHECKPOINT_RECORD  # torch: paid at collection
+from lifd.policy.baselines import HoldPolicy
 
 
 def free_port() -> int:
@@ -85,7 +86,7 @@ def test_sim_only_baselines_need_the_simulator(name):
 
 
 def test_hold_holds_the_first_pose():
-    p = HoldStill()
+    p = HoldPolicy.from_proprio()
     p.reset("x")
     first = {"proprio": np.arange(13, dtype=np.float32)}
     assert p.act(first).tolist() == list(range(6, 13))

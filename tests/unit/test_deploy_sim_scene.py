@@ -7,11 +7,13 @@ import pytest
 
 pytest.importorskip("mujoco")
 
-from lifd.control.sim_controller import Controller, ControllerConfig
-from lifd.control.sim_server import ServerConfig
-from lifd.control.sim_state import series_for_frequency
-from lifd.control.sim_task import GRIPPER_INPUT, GRIPPER_REGISTER, TaskScene, TaskSimulator
+from lifd.control.registers import GRIPPER_INPUT, GRIPPER_REGISTER
 from lifd.errors import ConfigError
+from lifd.sim.app import TaskSimulator
+from lifd.sim.controller import Controller, ControllerConfig
+from lifd.sim.server import ServerConfig
+from lifd.sim.state import series_for_frequency
+from lifd.sim.task import TaskScene
 
 
 @pytest.fixture(scope="module")

@@ -10,10 +10,10 @@ import torch
 
 from lifd.config import ConfigError, apply_overrides, preset
 from lifd.do.actions import ActionCoding, canonical_rotvec, gripper_levels
-from lifd.do.agent import LifdPolicy
 from lifd.do.language import LanguageEncoder
 from lifd.errors import ShapeError
 from lifd.model import LifdModel
+from lifd.policy.agent import LifdPolicy
 
 RELATIVE = dataclasses.replace(preset("tiny").policy, action_coding="tcp_relative")
 

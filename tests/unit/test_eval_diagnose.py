@@ -8,8 +8,8 @@ from lifd.envs.occlusion import RoiMask
 from lifd.errors import ConfigError
 from lifd.eval.diagnostics import RunSettings, compare_methods, memory_zeroing, occlusion_sweep
 from lifd.eval.latency import latency_sweep
-from lifd.eval.policies import HoldPolicy
 from lifd.eval.roi import mean_curve, roi_mask_diagnostic
+from lifd.policy.baselines import HoldPolicy
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -30,7 +30,7 @@ def assert_files(diag, out):
 
 
 def test_occlusion_sweep_success_falls_and_sci_rises(tmp_path):
-    methods = {"standin": StandInFactory(rate=0.0), "hold": HoldPolicy}
+    methods = {"standin": StandInFactory(rate=0.0), "hold": HoldPolicy.for_env}
     diag = occlusion_sweep(methods, settings(teacher=teacher), tmp_path, (0.0, 0.3, 0.4, 0.6))
     data = assert_files(diag, tmp_path)
     assert [r[0] for r in diag.rows] == [0, 30, 40, 60]
@@ -71,7 +71,7 @@ def test_memory_zeroing_hurts_only_before_the_decisive_step(tmp_path):
 
 def test_memory_zeroing_needs_a_policy_with_memory(tmp_path):
     with pytest.raises(ConfigError, match="zero_memory"):
-        memory_zeroing({"hold": HoldPolicy}, settings(), tmp_path, (1,))
+        memory_zeroing({"hold": HoldPolicy.for_env}, settings(), tmp_path, (1,))
 
 
 def test_roi_mask_summaries_match_hand_computed_numbers(tmp_path):
@@ -110,7 +110,7 @@ def test_mean_curve_averages_unequal_lengths():
 
 
 def test_compare_methods_reports_drops_against_the_control(tmp_path):
-    methods = {"full": StandInFactory(), "broken": HoldPolicy}
+    methods = {"full": StandInFactory(), "broken": HoldPolicy.for_env}
     diag = compare_methods(methods, settings(), tmp_path, control="full")
     assert_files(diag, tmp_path)
     assert diag.rows[0][:3] == ["**full**", "100.0 ± 0.0", "-"]
@@ -143,4 +143,4 @@ def test_latency_sweep_sets_j_and_names_the_device(tmp_path):
     assert data["context"]["device"].startswith("CPU")
     assert all(len(r["samples_ms"]) == 3 for r in data["results"])
     with pytest.raises(ConfigError, match="steps"):
-        latency_sweep(HoldPolicy, FakeEnvSpec(), "A", tmp_path)
+        latency_sweep(HoldPolicy.for_env, FakeEnvSpec(), "A", tmp_path)

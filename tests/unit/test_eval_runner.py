@@ -7,12 +7,13 @@ from test_eval_standins import BASE, FakeEnvSpec, StandInFactory, StandInPolicy,
 from lifd.data.schema import DemoReader
 from lifd.envs.occlusion import RoiMask, default_tolerance
 from lifd.errors import ConfigError, NonFiniteError
-from lifd.eval.policies import HoldPolicy, RandomPolicy, scene_tokens
 from lifd.eval.report import summarize, summary_markdown, write_report
 from lifd.eval.rollout import Perturbation, run_rollout
 from lifd.eval.runner import RecordOptions, evaluate
 from lifd.eval.seeds import EpisodeKey, episode_seed
 from lifd.eval.video import read_video, write_video
+from lifd.policy.baselines import HoldPolicy, RandomPolicy
+from lifd.policy.protocol import scene_tokens
 
 
 def key(task="A", s=0, i=0):
@@ -79,7 +80,9 @@ def test_memory_is_zeroed_before_the_step_it_names():
     run_rollout(env, policy, key(), perturbation=Perturbation(zero_memory_at=(10, 20)))
     assert policy.zeroed_at == [10, 20]
     with pytest.raises(ConfigError, match="zero_memory"):
-        run_rollout(env, HoldPolicy(env), key(), perturbation=Perturbation(zero_memory_at=(3,)))
+        run_rollout(
+            env, HoldPolicy.for_env(env), key(), perturbation=Perturbation(zero_memory_at=(3,))
+        )
 
 
 def test_a_nan_action_stops_the_episode_with_a_clear_error():
@@ -91,10 +94,10 @@ def test_a_nan_action_stops_the_episode_with_a_clear_error():
 def test_baselines_hold_and_draw_reproducibly():
     env = FakeEnvSpec().make("A")
     env.reset(0)
-    hold = HoldPolicy(env)
+    hold = HoldPolicy.for_env(env)
     hold.reset("x")
     np.testing.assert_array_equal(hold.act({}), np.zeros(2))
-    a, b = RandomPolicy(env), RandomPolicy(env)
+    a, b = RandomPolicy.for_env(env), RandomPolicy.for_env(env)
     a.seed(7)
     b.seed(7)
     x, y = a.act({}), b.act({})
@@ -116,7 +119,7 @@ def test_evaluate_matches_episodes_and_writes_reports_store_and_videos(tmp_path)
     record = RecordOptions(
         store=str(tmp_path / "rollouts"), video_dir=str(tmp_path / "videos"), videos=1, suite="fake"
     )
-    methods = {"standin": StandInFactory(), "hold": HoldPolicy}
+    methods = {"standin": StandInFactory(), "hold": HoldPolicy.for_env}
     results = evaluate(
         methods, ["A", "B"], env=FakeEnvSpec(), seeds=2, rollouts=2, record=record, progress=False
     )

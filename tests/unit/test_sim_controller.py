@@ -9,13 +9,13 @@ import pytest
 
 pytest.importorskip("mujoco")
 
-from lifd.control import sim_programs as sp
-from lifd.control import sim_robot as sr
 from lifd.control.rtde_wire import OUTPUT_VARIABLES
-from lifd.control.sim_controller import Controller, ControllerConfig
-from lifd.control.sim_programs import ScriptAssembler
-from lifd.control.sim_state import CB3, OUTPUT_GETTERS, InputState, RuntimeState
 from lifd.envs.ur5e import model as ur5e
+from lifd.sim import programs as sp
+from lifd.sim import robot as sr
+from lifd.sim.controller import Controller, ControllerConfig
+from lifd.sim.programs import ScriptAssembler
+from lifd.sim.state import CB3, OUTPUT_GETTERS, InputState, RuntimeState
 
 RNG = np.random.default_rng(20261214)
 DT = 0.0005

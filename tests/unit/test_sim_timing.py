@@ -13,10 +13,10 @@ from typing import Any
 import pytest
 
 from lifd.control import rtde_wire as w
-from lifd.control import sim_timing
-from lifd.control.sim_rtde import RtdeSession
-from lifd.control.sim_server import FaultConfig
 from lifd.errors import ConfigError
+from lifd.sim import timing as sim_timing
+from lifd.sim.faults import FaultConfig
+from lifd.sim.rtde import RtdeSession
 
 PERIOD = 0.008
 

@@ -10,7 +10,8 @@ from train_helpers import stage_fixtures
 from lifd.data.store import EpisodeStore
 from lifd.do.language import LanguageEncoder
 from lifd.errors import InvalidInputError, UnknownFieldError
-from lifd.train.cache import build_frames, build_targets, images_to_tensor, module_fingerprint
+from lifd.look.images import images_to_tensor
+from lifd.train.cache import build_frames, build_targets, module_fingerprint
 from lifd.train.distributed import Dist
 from lifd.train.fixture import synthetic_demo_store
 from lifd.train.parts import frozen_encoder, frozen_teacher, prepare_caches

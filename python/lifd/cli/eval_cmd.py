@@ -139,11 +139,11 @@ def run_settings(
         ConfigError: bad counts or sizes, or a teacher needed but no checkpoint to take it from.
     """
     from lifd.data.schema import parse_resolution
-    from lifd.eval.checkpoint import CheckpointTeacher, checkpoint_image_size
     from lifd.eval.diagnostics import RunSettings
     from lifd.eval.envs import EnvSpec, suite_tasks
     from lifd.eval.latency import describe_device
     from lifd.eval.runner import RecordOptions
+    from lifd.policy.checkpoint import CheckpointTeacher, checkpoint_image_size
 
     for name in ("seeds", "rollouts", "workers"):
         if getattr(args, name) < 1:

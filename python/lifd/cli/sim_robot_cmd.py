@@ -1,8 +1,8 @@
 """``lifd sim-robot``: the simulated UR5e that speaks RTDE, until Ctrl-C.
 
 With ``--task FAMILY`` the arm lives in that family's tabletop world (episode ``--seed``;
-`lifd.control.sim_task`), commands its gripper through RTDE register 40 and serves the policy
-camera on ``--camera-port`` (`lifd.control.sim_camera`), which is what ``lifd deploy`` talks to.
+`lifd.sim.task`), commands its gripper through RTDE register 40 and serves the policy
+camera on ``--camera-port`` (`lifd.sim.camera`), which is what ``lifd deploy`` talks to.
 
 Also runnable on its own: ``python -m lifd.cli.sim_robot_cmd [options]``.
 """
@@ -142,9 +142,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> Any:  # noqa: ANN401 - avoids a heavy import
     """The `ServerConfig` the options describe."""
-    from lifd.control.sim_controller import ControllerConfig
-    from lifd.control.sim_server import FaultConfig, ServerConfig
-    from lifd.control.sim_state import series_for_frequency
+    from lifd.sim.controller import ControllerConfig
+    from lifd.sim.faults import FaultConfig
+    from lifd.sim.server import ServerConfig
+    from lifd.sim.state import series_for_frequency
 
     version = None
     if args.version:
@@ -204,16 +205,16 @@ def run(args: argparse.Namespace) -> int:
     # interval lets the tick thread in quickly when a session thread holds the GIL
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     sys.setswitchinterval(0.0005)
-    from lifd.control.sim_server import SimServer
+    from lifd.sim.server import SimServer
 
     cfg = config_from_args(args)
     if args.timing_json:
-        from lifd.control import sim_timing
+        from lifd.sim import timing as sim_timing
 
         sim_timing.enable(args.timing_json)
     task_sim: Any = None
     if args.task:
-        from lifd.control.sim_task import TaskSimulator
+        from lifd.sim.app import TaskSimulator
 
         size = args.camera_size
         if len(size) not in (1, 2):

@@ -16,5 +16,5 @@ waypoints into a jerk-limited 125 Hz joint stream over RTDE. Pieces, one module 
 * `lifd.deploy.runner`: the loop and its stop-on-every-exit-path handling;
 * `lifd.deploy.report`: per-episode outcomes and the JSON summary.
 
-The simulator side is `lifd.control.sim_task` (``lifd sim-robot --task``).
+The simulator side is `lifd.sim.task` (``lifd sim-robot --task``).
 """

@@ -3,7 +3,7 @@
 ``--camera`` names one:
 
 * ``sim://HOST:PORT``: `SimCamera`, the endpoint of ``lifd sim-robot --task``
-  (`lifd.control.sim_camera`). Each `SimCamera.read` asks for a frame captured at the
+  (`lifd.sim.camera`). Each `SimCamera.read` asks for a frame captured at the
   simulator's next tick; its capture time is the controller clock, turned into host time with
   the control loop's clock offset (`lifd.control.robot.RobotState.clock_offset`). The frame
   also carries the task's success flag, instruction and (for a mirroring scripted expert) the
@@ -26,6 +26,7 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
+from lifd.control.camera_wire import read_reply
 from lifd.errors import ConfigError, LifdError
 
 __all__ = [
@@ -101,7 +102,7 @@ def fit_image(rgb: Image, size: tuple[int, int] | None) -> Image:
 
 
 class SimCamera:
-    """The task simulator's camera endpoint (see `lifd.control.sim_camera`).
+    """The task simulator's camera endpoint (see `lifd.sim.camera`).
 
     Args:
         host: the simulator's host.
@@ -125,8 +126,6 @@ class SimCamera:
         self.info = self._request("INFO")[0]
 
     def _request(self, line: str) -> tuple[dict[str, Any], bytes]:
-        from lifd.control.sim_camera import read_reply
-
         try:
             self._sock.sendall((line + "\n").encode())
             header, payload = read_reply(self._stream)

@@ -3,7 +3,7 @@
 The Rust control loop drives the arm and writes no gripper command (it can *read* the
 opening: ``UR5eController(gripper_register=40)``), so deployment opens its own RTDE session
 (protocol v2, our `lifd.control.rtde_wire` codec) that owns one input field and reads one
-output field (`lifd.control.sim_task`): ``input_double_register_40`` takes the
+output field (`lifd.sim.task`): ``input_double_register_40`` takes the
 wanted opening in [0, 1] (the action's last element), ``output_double_register_40`` reports
 the measured opening in the same unit. The simulated UR5e's task scene serves both; a real
 UR5e needs a URScript thread that forwards them to its gripper (not part of lifd).
@@ -18,7 +18,7 @@ import socket
 from typing import Protocol
 
 from lifd.control import rtde_wire as w
-from lifd.control.sim_task import GRIPPER_INPUT, GRIPPER_OUTPUT
+from lifd.control.registers import GRIPPER_INPUT, GRIPPER_OUTPUT
 from lifd.errors import InvalidInputError, LifdError, NonFiniteError
 
 __all__ = ["Gripper", "GripperError", "NoGripper", "RtdeGripper"]

@@ -1,15 +1,16 @@
 """The policies ``lifd deploy`` can run, built from ``--policy``.
 
-Every policy has ``reset(instruction)`` and ``act(observation) -> action`` with the
-observation of `lifd.eval.envs` (``{"rgb": (H, W, 3) u8, "proprio": (13,) f32,
-"instruction": str}``) plus, from the simulator only, ``"scene"``: the camera header with the
+Every policy follows `lifd.policy.protocol.Policy`; the baselines are those of
+`lifd.policy.baselines`. The observation is ``{"rgb": (H, W, 3) u8, "proprio": (13,) f32,
+"instruction": str}`` plus, from the simulator only, ``"scene"``: the camera header with the
 world's state. The action is the UR5e's ``(7,)`` absolute TCP target ``[x, y, z, rx, ry, rz,
 gripper]`` (base frame, metres, rotation vector, opening in [0, 1]) or a ``(K, 7)`` chunk.
 
-* a checkpoint folder: `lifd.eval.checkpoint.load_policy`, after `check_checkpoint` read its
+* a checkpoint folder: `lifd.policy.checkpoint.load_policy`, after `check_checkpoint` read its
   record (format version, preset when ``--preset`` is given, a UR5e's action and proprio
   widths), so a wrong checkpoint fails before anything connects;
-* ``hold``: stay at the first observation's pose and opening (a safe smoke test on a real arm);
+* ``hold``: stay at the first observation's pose and opening (``proprio[6:13]``; a safe smoke
+  test on a real arm);
 * ``expert``: the scripted expert of `lifd.envs.ur5e.experts`, on a local mirror of the
   simulator's world (`MirrorExpert`): it reads privileged state, so it runs against
   ``sim://`` only;
@@ -21,84 +22,22 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from lifd.errors import CheckpointError, ConfigError
+from lifd.policy.baselines import HoldPolicy, RandomPolicy
+from lifd.policy.protocol import Policy
 
-__all__ = [
-    "SIM_ONLY",
-    "DeployPolicy",
-    "HoldStill",
-    "MirrorExpert",
-    "UniformRandom",
-    "build_policy",
-    "check_checkpoint",
-]
+__all__ = ["SIM_ONLY", "MirrorExpert", "build_policy", "check_checkpoint"]
 
 Action = npt.NDArray[np.float32]
 UR5E_ACTION_DIM = 7
 UR5E_PROPRIO_DIM = 13
 SIM_ONLY = ("expert", "random")
 """Baselines that need the simulator (privileged state, or motions unsafe on a real arm)."""
-
-
-class DeployPolicy(Protocol):
-    """What the deploy loop runs (optional: ``seed(int)`` before each ``reset``)."""
-
-    def reset(self, instruction: str | None = None) -> None:
-        """Start an episode."""
-        ...
-
-    def act(self, observation: dict[str, Any]) -> Any:  # noqa: ANN401 - array or tensor
-        """``(7,)`` or ``(K, 7)`` for one observation."""
-        ...
-
-
-class HoldStill:
-    """Hold the TCP pose and gripper opening of the episode's first observation."""
-
-    def __init__(self) -> None:
-        self._hold: Action | None = None
-
-    def reset(self, instruction: str | None = None) -> None:
-        """Forget the held pose."""
-        del instruction
-        self._hold = None
-
-    def act(self, observation: dict[str, Any]) -> Action:
-        """(7,) ``proprio[6:13]`` of the first observation."""
-        if self._hold is None:
-            self._hold = np.asarray(observation["proprio"], dtype=np.float32)[6:13].copy()
-        return self._hold.copy()
-
-
-class UniformRandom:
-    """Uniform actions in `lifd.envs.ur5e.env.ACTION_LOW` .. ``ACTION_HIGH`` (simulator only).
-
-    Args:
-        seed: the generator's seed (re-seeded per episode by `seed`).
-    """
-
-    def __init__(self, seed: int = 0) -> None:
-        self._rng = np.random.default_rng(seed)
-
-    def seed(self, seed: int) -> None:
-        """Re-seed for an episode (as `lifd.eval.policies.RandomPolicy` does)."""
-        self._rng = np.random.default_rng([seed, 0x5EED])
-
-    def reset(self, instruction: str | None = None) -> None:
-        """Nothing to clear."""
-        del instruction
-
-    def act(self, observation: dict[str, Any]) -> Action:
-        """(7,) a uniform draw."""
-        del observation
-        from lifd.envs.ur5e.env import ACTION_HIGH, ACTION_LOW
-
-        return self._rng.uniform(ACTION_LOW, ACTION_HIGH).astype(np.float32)
 
 
 class MirrorExpert:
@@ -225,7 +164,7 @@ def build_policy(
     steps: int | None = None,
     device: str = "cpu",
     preset: str | None = None,
-) -> tuple[DeployPolicy, int | None]:
+) -> tuple[Policy, int | None]:
     """The policy ``--policy`` names, and its image side [px] (None: any size).
 
     Args:
@@ -249,15 +188,17 @@ def build_policy(
             else f"--policy {name} moves at random: only against the simulator (sim://)"
         )
     if name == "hold":
-        return HoldStill(), None
+        return HoldPolicy.from_proprio(), None
     if name == "random":
-        return UniformRandom(), None
+        from lifd.envs.ur5e.env import ACTION_HIGH, ACTION_LOW
+
+        return RandomPolicy(ACTION_LOW, ACTION_HIGH), None
     if name == "expert":
         if task is None:
             raise ConfigError("--policy expert needs the simulator's task")
         return MirrorExpert(task, rate), None
     check_checkpoint(name, preset)
-    from lifd.eval.checkpoint import checkpoint_image_size, load_policy
+    from lifd.policy.checkpoint import checkpoint_image_size, load_policy
 
     size = checkpoint_image_size(name)
     return load_policy(name, steps=steps, device=device), size

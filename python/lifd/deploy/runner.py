@@ -40,11 +40,12 @@ from lifd.control.robot import ControlLimits, RobotFaultError, UR5eController
 from lifd.deploy.camera import CameraSource, SimCamera, fit_image, open_camera
 from lifd.deploy.gripper import Gripper, NoGripper, RtdeGripper
 from lifd.deploy.options import SIM_SILENCE_FAULT, DeployConfig
-from lifd.deploy.policies import DeployPolicy, build_policy
+from lifd.deploy.policies import build_policy
 from lifd.deploy.recorder import DeployRecorder
 from lifd.deploy.report import DeployResult, EpisodeOutcome, summarize, write_json
 from lifd.deploy.timing import check_action, stamp_actions
 from lifd.errors import ConfigError, InvalidInputError, LifdError, NonFiniteError
+from lifd.policy.protocol import Policy
 
 __all__ = ["DeployConfig", "DeployResult", "EpisodeOutcome", "deploy"]
 
@@ -52,14 +53,27 @@ ACTION_DIM = 7
 REAL_MAX_STEPS = 300
 
 
-def _clip_target(action: np.ndarray[Any, Any], limits: ControlLimits) -> np.ndarray[Any, Any]:
-    """The pose clipped into the env's action box and the loop's workspace, opening to [0, 1]."""
-    from lifd.envs.ur5e.env import ACTION_HIGH, ACTION_LOW
+def _target_box(limits: ControlLimits, simulated: bool) -> tuple[np.ndarray[Any, Any], ...]:
+    """The (3,) corners the TCP targets are clipped to.
 
-    lo = np.maximum(ACTION_LOW[:3], np.asarray(limits.workspace_min))
-    hi = np.minimum(ACTION_HIGH[:3], np.asarray(limits.workspace_max))
+    The loop's workspace box and, against the simulator only, the tabletop world's action box
+    (the box its policies trained in); a real arm is bounded by its `ControlLimits` alone.
+    """
+    lo = np.asarray(limits.workspace_min, dtype=np.float64)
+    hi = np.asarray(limits.workspace_max, dtype=np.float64)
+    if simulated:
+        from lifd.envs.ur5e.env import ACTION_HIGH, ACTION_LOW
+
+        lo, hi = np.maximum(ACTION_LOW[:3], lo), np.minimum(ACTION_HIGH[:3], hi)
+    return lo, hi
+
+
+def _clip_target(
+    action: np.ndarray[Any, Any], box: tuple[np.ndarray[Any, Any], ...]
+) -> np.ndarray[Any, Any]:
+    """The pose clipped into ``box`` (see `_target_box`), the opening to [0, 1]."""
     out = action.copy()
-    out[:3] = np.clip(out[:3], lo, hi)
+    out[:3] = np.clip(out[:3], box[0], box[1])
     out[6] = min(max(float(out[6]), 0.0), 1.0)
     return out
 
@@ -78,10 +92,9 @@ class _Episode:
     ) -> None:
         self.cfg, self.robot, self.camera = cfg, robot, camera
         self.gripper, self.recorder, self.image_size = gripper, recorder, image_size
+        self.box = _target_box(robot.limits, isinstance(camera, SimCamera))
 
-    def run(
-        self, policy: DeployPolicy, instruction: str, max_steps: int, out: EpisodeOutcome
-    ) -> None:
+    def run(self, policy: Policy, instruction: str, max_steps: int, out: EpisodeOutcome) -> None:
         cfg, robot = self.cfg, self.robot
         dt = 1.0 / cfg.rate
         t_start = time.monotonic() + dt
@@ -123,10 +136,10 @@ class _Episode:
                 offset=cfg.action_offset,
                 exec_latency=cfg.exec_latency,
             )
-            first = _clip_target(sched.actions[0], robot.limits)
+            first = _clip_target(sched.actions[0], self.box)
             for t, a in zip(sched.times, sched.actions, strict=True):
                 try:
-                    robot.schedule_waypoint(_clip_target(a, robot.limits)[:6], float(t))
+                    robot.schedule_waypoint(_clip_target(a, self.box)[:6], float(t))
                 except NonFiniteError:
                     raise
                 except InvalidInputError:
@@ -168,7 +181,7 @@ def _max_steps(cfg: DeployConfig, task: str | None) -> int:
     return max(1, round(MAX_STEPS[task] * cfg.rate / 10.0))  # type: ignore[index]
 
 
-def deploy(cfg: DeployConfig, policy: DeployPolicy | None = None) -> DeployResult:
+def deploy(cfg: DeployConfig, policy: Policy | None = None) -> DeployResult:
     """Run ``cfg.episodes`` episodes of a policy on the robot (see the module docstring).
 
     Args:
@@ -259,7 +272,7 @@ def task_instruction(camera: CameraSource, cfg: DeployConfig) -> str | None:
     return cfg.instruction
 
 
-def _warm_up(policy: DeployPolicy, size: tuple[int, int], instruction: str | None) -> None:
+def _warm_up(policy: Policy, size: tuple[int, int], instruction: str | None) -> None:
     """One throw-away step before any clock runs.
 
     A checkpoint's first ``act`` loads the language encoder and initialises torch: seconds
@@ -287,7 +300,7 @@ def _is_connection(exc: LifdError) -> bool:
 def _one_episode(
     cfg: DeployConfig,
     camera: CameraSource,
-    policy: DeployPolicy,
+    policy: Policy,
     recorder: DeployRecorder,
     image_size: tuple[int, int],
     max_steps: int,

@@ -192,7 +192,7 @@ def collect_features(
     import torch
 
     from lifd.data.schema import DemoReader
-    from lifd.train.cache import images_to_tensor
+    from lifd.look.images import images_to_tensor
 
     wanted = sorted({int(s) for s in steps})
     if not wanted or wanted[0] < 0:
@@ -268,9 +268,9 @@ def probe_diagnostic(
     Raises:
         ConfigError: not a UR5e store of one task, or fewer episodes than folds.
     """
-    from lifd.eval.checkpoint import load_model
     from lifd.eval.diagnostics import Diagnostic, write_diagnostic
     from lifd.eval.plots import curve_plot
+    from lifd.policy.checkpoint import load_model
 
     names, starts = object_starts(store)
     e = starts.shape[0]

@@ -31,8 +31,8 @@ from lifd import sci
 from lifd.envs.occlusion import MAX_OCCLUDED_FRACTION, RoiMask, occlude_squares
 from lifd.errors import ConfigError, NonFiniteError, ShapeError
 from lifd.eval.envs import EvalEnv, Observation
-from lifd.eval.policies import Policy, scene_tokens
 from lifd.eval.seeds import EpisodeKey
+from lifd.policy.protocol import Policy, scene_tokens
 
 __all__ = ["Perturbation", "RolloutResult", "TeacherFn", "run_rollout"]
 

@@ -28,10 +28,11 @@ from tqdm import tqdm
 from lifd import __version__, sci
 from lifd.errors import ConfigError
 from lifd.eval.envs import EvalEnv
-from lifd.eval.policies import Policy, PolicyFactory
+from lifd.eval.policies import PolicyFactory
 from lifd.eval.rollout import Perturbation, RolloutResult, TeacherFn, run_rollout
 from lifd.eval.seeds import EpisodeKey, episode_plan
 from lifd.eval.video import write_video
+from lifd.policy.protocol import Policy
 
 __all__ = ["EnvFactory", "Job", "RecordOptions", "evaluate", "run_job"]
 

@@ -40,7 +40,6 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F  # noqa: N812
 from numpy.typing import NDArray
 from torch import Tensor, nn
 from tqdm import tqdm
@@ -49,6 +48,7 @@ from lifd.data.store import EpisodeStore, Field
 from lifd.envs.occlusion import MAX_OCCLUDED_FRACTION, occlude_squares
 from lifd.errors import InvalidInputError, UnknownFieldError
 from lifd.imagine.model import Imagine
+from lifd.look.images import images_to_tensor
 
 __all__ = [
     "DemoFields",
@@ -56,7 +56,6 @@ __all__ = [
     "build_scenes",
     "build_targets",
     "file_fingerprint",
-    "images_to_tensor",
     "module_fingerprint",
     "open_cache",
     "store_fingerprint",
@@ -116,29 +115,6 @@ def module_fingerprint(module: nn.Module | None) -> str:
 def file_fingerprint(*parts: str) -> str:
     """A short cache key from the fingerprints and settings it depends on."""
     return hashlib.sha256("\n".join((_FORMAT, *parts)).encode()).hexdigest()[:20]
-
-
-def images_to_tensor(images: NDArray[Any] | Tensor, size: int) -> Tensor:
-    """u8 images to the encoder's input: float in [0, 1], channels first, resized.
-
-    Args:
-        images: (..., H, W, 3) uint8.
-        size: the encoder's square input size (``encoder.image_size``).
-
-    Returns:
-        (..., 3, size, size) float32.
-    """
-    x = images if isinstance(images, Tensor) else torch.from_numpy(np.array(images))
-    if x.ndim < 3 or x.shape[-1] != 3 or x.dtype != torch.uint8:
-        raise InvalidInputError(
-            f"images must be (..., H, W, 3) uint8, got {tuple(x.shape)} {x.dtype}"
-        )
-    lead = x.shape[:-3]
-    flat = x.reshape(-1, *x.shape[-3:]).permute(0, 3, 1, 2).float() / 255.0
-    if flat.shape[-2:] != (size, size):
-        flat = F.interpolate(flat, size=(size, size), mode="bilinear", antialias=True)
-        flat = flat.clamp(0.0, 1.0)
-    return flat.reshape(*lead, 3, size, size)
 
 
 Encode = Callable[[Tensor], Tensor]

@@ -23,6 +23,7 @@ from safetensors.torch import load_file, save_file
 from torch import Tensor
 
 from lifd.errors import CheckpointError
+from lifd.files import fsync_dir
 
 __all__ = [
     "Checkpoint",
@@ -30,7 +31,6 @@ __all__ = [
     "load_checkpoint",
     "restore_training",
     "save_checkpoint",
-    "save_tensors_atomic",
     "save_training",
 ]
 
@@ -56,32 +56,11 @@ class Checkpoint:
     state: dict[str, Any]
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _write_synced(path: Path, data: bytes) -> None:
     with open(path, "wb") as f:
         f.write(data)
         f.flush()
         os.fsync(f.fileno())
-
-
-def save_tensors_atomic(
-    tensors: dict[str, Tensor], path: str | os.PathLike[str], metadata: dict[str, str] | None = None
-) -> None:
-    """Write a safetensors file so that ``path`` holds either the old or the new file, whole."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, tmp, metadata)
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
 
 
 def save_checkpoint(
@@ -122,11 +101,11 @@ def save_checkpoint(
     if final.exists():
         shutil.rmtree(final)
     os.replace(tmp, final)
-    _fsync_dir(run)
+    fsync_dir(run)
     pointer = run / f".{_LATEST}.tmp"
     _write_synced(pointer, final.name.encode())
     os.replace(pointer, run / _LATEST)
-    _fsync_dir(run)
+    fsync_dir(run)
     old = sorted(p for p in run.glob("ckpt-*") if p.is_dir() and p != final)
     for stale in old[: max(0, len(old) - (keep - 1))]:
         shutil.rmtree(stale, ignore_errors=True)

@@ -38,9 +38,9 @@ from torch import Tensor, nn
 from lifd.config import LifdConfig
 from lifd.config import save as save_config
 from lifd.errors import ConfigError, InvalidInputError
+from lifd.files import save_tensors_atomic
 from lifd.imagine.model import Imagine, ImagineContext
 from lifd.sci import scene_contradiction
-from lifd.train.checkpoint import save_tensors_atomic
 from lifd.train.distributed import Dist
 from lifd.train.loop import train_loop
 from lifd.train.parts import LanguageChoice, fresh_imagine, run_report, scored_episodes, setup_run

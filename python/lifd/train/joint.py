@@ -47,10 +47,10 @@ from lifd.config import LifdConfig
 from lifd.config import save as save_config
 from lifd.do.policy import chunk_loss
 from lifd.errors import InvalidInputError
+from lifd.files import save_tensors_atomic
 from lifd.imagine.model import Imagine, ImagineContext
 from lifd.look.teacher import Teacher, curriculum_level, ema_beta, sample_subsets
 from lifd.train.cache import build_scenes, build_targets, module_fingerprint
-from lifd.train.checkpoint import save_tensors_atomic
 from lifd.train.distributed import Dist
 from lifd.train.imagine import evaluate_imagine
 from lifd.train.loop import train_loop

@@ -26,11 +26,12 @@ from tqdm import tqdm
 
 from lifd.config import LifdConfig, to_dict
 from lifd.config import save as save_config
+from lifd.files import save_tensors_atomic
 from lifd.look.encoder import LookEncoder
 from lifd.look.geometry import pose_encoding_to_extrinsics_intrinsics, rotation_angle_deg
 from lifd.look.losses import encoder_loss
 from lifd.look.synthetic import GeometryBatch, synthetic_scenes
-from lifd.train.checkpoint import restore_training, save_tensors_atomic, save_training
+from lifd.train.checkpoint import restore_training, save_training
 from lifd.train.schedule import warmup_cosine
 
 __all__ = ["LookRun", "evaluate_look", "synthetic_source", "train_look"]

@@ -54,10 +54,10 @@ from lifd.do.policy import (
     policy_loss,
 )
 from lifd.errors import InvalidInputError
+from lifd.files import save_tensors_atomic
 from lifd.focus.slots import SceneReadout, make_readout
 from lifd.imagine.model import Imagine
 from lifd.train.cache import build_scenes, module_fingerprint
-from lifd.train.checkpoint import save_tensors_atomic
 from lifd.train.distributed import Dist
 from lifd.train.imagine import evaluate_imagine
 from lifd.train.loop import train_loop

@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from lifd.config import LifdConfig, to_dict
 from lifd.config import save as save_config
+from lifd.files import save_tensors_atomic
 from lifd.look.encoder import LookEncoder
 from lifd.look.synthetic import synthetic_scenes
 from lifd.look.teacher import (
@@ -36,7 +37,7 @@ from lifd.look.teacher import (
     ema_beta,
     sample_subsets,
 )
-from lifd.train.checkpoint import restore_training, save_tensors_atomic, save_training
+from lifd.train.checkpoint import restore_training, save_training
 from lifd.train.schedule import warmup_cosine
 
 __all__ = ["TeacherRun", "encode_views", "evaluate_teacher", "train_teacher"]

@@ -2,7 +2,7 @@
 //!
 //! The program runs on the controller and is the other half of the register protocol the loop
 //! speaks (register base `b`, default 24; the simulator's emulator in
-//! `python/lifd/control/sim_programs.py` implements the same protocol):
+//! `python/lifd/sim/programs.py` implements the same protocol):
 //!
 //! * inputs, written by the loop every tick: `input_int_register_b` sequence number (+1 per
 //!   tick, also the RTDE watchdog variable), `input_int_register_b+1` mode (0 hold, 1 servoj,

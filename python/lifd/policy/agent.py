@@ -41,7 +41,6 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-import torch.nn.functional as F  # noqa: N812
 from numpy.typing import NDArray
 from torch import Tensor
 
@@ -49,6 +48,7 @@ from lifd.config import PolicyConfig
 from lifd.do.actions import ActionCoding
 from lifd.do.language import LanguageEncoder
 from lifd.errors import InvalidDtypeError, InvalidInputError, NonFiniteError, ShapeError
+from lifd.look.images import images_to_tensor
 from lifd.model import LifdModel
 
 __all__ = ["LifdPolicy", "PolicyDiagnostics", "Sampler"]
@@ -305,18 +305,14 @@ class LifdPolicy:
 
     def _image(self, rgb: object) -> Tensor:
         array = np.asarray(rgb)
-        if array.dtype != np.uint8:
-            raise InvalidDtypeError(f"observation['rgb'] must be uint8, got {array.dtype}")
-        if array.ndim != 3 or array.shape[2] != 3 or 0 in array.shape:
+        if array.ndim != 3:
             raise ShapeError(f"observation['rgb'] must be (H, W, 3), got {array.shape}")
-        image = torch.from_numpy(np.ascontiguousarray(array)).to(self.device)
-        image = image.permute(2, 0, 1)[None].float().div_(255.0)  # (1, 3, H, W)
-        size = self.config.encoder.image_size
-        if image.shape[-2:] != (size, size):
-            image = F.interpolate(
-                image, size=(size, size), mode="bilinear", align_corners=False, antialias=True
-            ).clamp_(0.0, 1.0)
-        return image
+        return images_to_tensor(  # (1, 3, S, S)
+            array[None],
+            self.config.encoder.image_size,
+            device=self.device,
+            name="observation['rgb']",
+        )
 
     def _proprio(self, proprio: object) -> Tensor:
         width = self.config.policy.proprio_dim

@@ -7,14 +7,33 @@ drive the fault switches and read the statistics of a running simulator from ano
 from __future__ import annotations
 
 import json
-from typing import TYPE_CHECKING
+from collections.abc import Callable
+from typing import Any, Protocol, TypeVar
 
-from lifd.control.sim_controller import Controller
-from lifd.control.sim_programs import OneTick
-from lifd.control.sim_state import RobotMode, RuntimeState, SafetyMode
+from lifd.sim.controller import Controller
+from lifd.sim.programs import OneTick
+from lifd.sim.state import RobotMode, RuntimeState, SafetyMode
 
-if TYPE_CHECKING:
-    from lifd.control.sim_server import SimServer
+R = TypeVar("R")
+
+
+class DashboardHost(Protocol):
+    """What the dashboard needs of its server (`lifd.sim.server.SimServer` is one)."""
+
+    controller: Controller
+    loaded_program: str
+
+    def call(self, fn: Callable[[Controller], R], timeout: float = 2.0) -> R | None:
+        """Run ``fn`` on the tick thread and return its result (None on timeout)."""
+        ...
+
+    def silence(self, seconds: float) -> None:
+        """Mute every RTDE session's output for ``seconds``."""
+        ...
+
+    def session_stats(self) -> list[dict[str, Any]]:
+        """One record of counters per RTDE session."""
+        ...
 
 
 # --- dashboard ----------------------------------------------------------------------------------
@@ -38,7 +57,7 @@ class _IdleProgram(OneTick):
         return True
 
 
-def dashboard_reply(server: SimServer, line: str) -> str | None:
+def dashboard_reply(server: DashboardHost, line: str) -> str | None:
     """The dashboard's answer to one command line (None: close the connection)."""
     cmd = line.strip()
     low = cmd.lower()
@@ -139,7 +158,7 @@ def _restart_safety(c: Controller) -> None:
     c.power_off()
 
 
-def _sim_command(server: SimServer, cmd: str) -> str:
+def _sim_command(server: DashboardHost, cmd: str) -> str:
     """The ``sim ...`` extension: fault switches and statistics for tests and operators."""
     word, _, arg = cmd.partition(" ")
     if word == "protective_stop":

@@ -1,7 +1,7 @@
 """Trained checkpoints as evaluation policies and as the frozen SCI teacher.
 
 A checkpoint is a model folder written by `lifd.model.LifdModel.save` (weights, config,
-record). :func:`load_policy` wraps it in `lifd.do.agent.LifdPolicy`; :class:`CheckpointTeacher`
+record). :func:`load_policy` wraps it in `lifd.policy.agent.LifdPolicy`; :class:`CheckpointTeacher`
 turns unmasked training views into ``S*_t`` with the same model's frozen encoder and EMA
 teacher (``S*_t = A_phi(E(view_1), ..., E(view_V))``, each view encoded on its own, DESIGN.md
 section 2). Models are loaded once per process and path.
@@ -21,9 +21,9 @@ import numpy.typing as npt
 from lifd.errors import CheckpointError, ConfigError, ShapeError
 
 if TYPE_CHECKING:
-    from lifd.do.agent import LifdPolicy
     from lifd.do.language import LanguageEncoder
     from lifd.model import LifdModel
+    from lifd.policy.agent import LifdPolicy
 
 __all__ = ["CheckpointTeacher", "checkpoint_image_size", "load_model", "load_policy"]
 
@@ -77,7 +77,7 @@ def load_policy(
     device: str = "cpu",
     language: LanguageEncoder | None = None,
 ) -> LifdPolicy:
-    """A `lifd.do.agent.LifdPolicy` over a checkpoint (its noise seeded, re-seeded per reset).
+    """A `lifd.policy.agent.LifdPolicy` over a checkpoint (its noise seeded, re-seeded per reset).
 
     Args:
         path: the model folder.
@@ -89,7 +89,7 @@ def load_policy(
         ConfigError: no such folder.
         CheckpointError: not a usable model folder.
     """
-    from lifd.do.agent import LifdPolicy
+    from lifd.policy.agent import LifdPolicy
 
     model = load_model(path, device)
     return LifdPolicy(model, steps=steps, device=device, seed=0, language=language)
@@ -121,7 +121,8 @@ class CheckpointTeacher:
             ShapeError: views that are not (V, h, w, 3).
         """
         import torch
-        import torch.nn.functional as F  # noqa: N812
+
+        from lifd.look.images import images_to_tensor
 
         arr = np.asarray(views)
         if arr.ndim != 4 or arr.shape[-1] != 3 or arr.dtype != np.uint8:
@@ -131,12 +132,7 @@ class CheckpointTeacher:
         model = load_model(self.path, self.device)
         size = model.config.encoder.image_size
         with torch.inference_mode():
-            x = torch.from_numpy(np.ascontiguousarray(arr)).to(self.device)
-            x = x.permute(0, 3, 1, 2).float().div_(255.0)  # (V, 3, h, w)
-            if x.shape[-2:] != (size, size):
-                x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True).clamp_(
-                    0, 1
-                )
+            x = images_to_tensor(arr, size, device=self.device, name="teacher views")
             lst = model.lst(x)  # (V, N, d)
             targets = model.teacher_targets(lst[None])[0]  # (M, d)
         out: npt.NDArray[np.float32] = targets.float().cpu().numpy()

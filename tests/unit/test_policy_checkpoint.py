@@ -5,10 +5,10 @@ import pytest
 from test_eval_standins import FakeEnvSpec
 
 from lifd.errors import CheckpointError, ConfigError
-from lifd.eval.checkpoint import CheckpointTeacher, checkpoint_image_size, load_policy
 from lifd.eval.policies import PolicySpec
 from lifd.eval.rollout import run_rollout
 from lifd.eval.seeds import EpisodeKey
+from lifd.policy.checkpoint import CheckpointTeacher, checkpoint_image_size, load_policy
 
 pytestmark = pytest.mark.slow
 

@@ -7,19 +7,16 @@ every controller tick steps the whole tabletop world (blocks, bowl, container) u
 computed torque that tracks the servoj reference. The environment's own ``step`` is never
 called; only its reset (the episode's variation) and its success test are used.
 
-The gripper is commanded over RTDE, by an input register any client may claim
-(`GRIPPER_INPUT`, ``input_double_register_40``): the wanted opening in [0, 1] (0 shut, 1 fully
-open, the action's unit), applied at the next tick once a client has written it after the
-episode's reset (until then the jaws stay open). The measured opening, in the same unit, is
-published every tick on `GRIPPER_OUTPUT` (``output_double_register_40``). Registers 40+ do not
-meet our servo program's (24..33 with the default base). On a real UR5e the same two registers
-need a URScript thread that forwards them to the gripper (not part of lifd).
+The gripper follows the register map of `lifd.control.registers`: the wanted opening is read
+from `GRIPPER_INPUT` and applied at the next tick once a client has written it after the
+episode's reset (until then the jaws stay open); the measured opening is published every tick
+on ``GRIPPER_OUTPUT``.
 
 Frames: `TaskScene.capture` copies the world's state on the tick thread (at the first tick
 after the request) and judges the task there (`lifd.envs.ur5e.world.TaskWorld.evaluate`, as one
 environment step would), then renders the policy camera ``front`` from the copy on the caller's
-thread. The capture time is the controller clock of the state copied. `lifd.control.sim_camera`
-serves this on its own TCP port.
+thread. The capture time is the controller clock of the state copied. `lifd.sim.camera`
+serves this on its own TCP port; `lifd.sim.app` wires scene, controller and servers.
 """
 
 from __future__ import annotations
@@ -32,33 +29,20 @@ import mujoco  # type: ignore[import-untyped]
 import numpy as np
 import numpy.typing as npt
 
-from lifd.control.sim_robot import SimArm
+from lifd.control.registers import GRIPPER_INPUT, GRIPPER_REGISTER
 from lifd.envs.ur5e.model import GRIPPER_MAX_WIDTH
 from lifd.errors import ConfigError
+from lifd.sim.robot import SimArm
 
 if TYPE_CHECKING:
-    from lifd.control.sim_camera import CameraServer
-    from lifd.control.sim_controller import Controller
-    from lifd.control.sim_server import ServerConfig
-    from lifd.control.sim_state import Snapshot
     from lifd.envs.render import RGBDRenderer
+    from lifd.sim.controller import Controller
+    from lifd.sim.state import Snapshot
 
 __all__ = [
-    "GRIPPER_INPUT",
-    "GRIPPER_OUTPUT",
-    "GRIPPER_REGISTER",
     "Capture",
     "TaskScene",
-    "TaskSimulator",
-    "with_task_physics",
 ]
-
-GRIPPER_REGISTER = 40
-"""RTDE register number of the gripper channel (input: command, output: measurement)."""
-GRIPPER_INPUT = f"input_double_register_{GRIPPER_REGISTER}"
-"""The commanded gripper opening in [0, 1] (an RTDE input field)."""
-GRIPPER_OUTPUT = f"output_double_register_{GRIPPER_REGISTER}"
-"""The measured gripper opening in [0, 1] (an RTDE output field)."""
 
 
 @dataclass(frozen=True)
@@ -232,93 +216,3 @@ class TaskScene:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
-
-
-class TaskSimulator:
-    """The simulated UR5e in a task scene with its camera endpoint: what ``--task`` starts.
-
-    Use as a context manager (or `start` / `close`)::
-
-        cfg = ServerConfig(controller=ControllerConfig(series=CB3)).with_free_ports()
-        with TaskSimulator(cfg, "OM", seed=3) as sim:
-            sim.server.ports["rtde"], sim.camera_port
-
-    Args:
-        config: the server's ports and controller options; its physics must be ``dynamic``
-            (`with_task_physics` gives such a config).
-        task: family name.
-        seed: reset seed of the first episode.
-        image_size: (W, H) of the policy camera [px].
-        camera_port: the camera endpoint's TCP port (0: a free one).
-        scene: the task scene's variation, ``"full"`` or ``"plain"``.
-
-    Raises:
-        ConfigError: an unknown family, a bad size or ``ideal`` physics.
-    """
-
-    def __init__(
-        self,
-        config: ServerConfig,
-        task: str,
-        seed: int = 0,
-        image_size: tuple[int, int] = (112, 112),
-        camera_port: int = 0,
-        scene: str = "full",
-    ) -> None:
-        from lifd.control.sim_controller import Controller
-        from lifd.control.sim_server import SimServer
-
-        if config.controller.physics != "dynamic":
-            raise ConfigError(
-                "a task scene needs --servoj dynamic (objects only move under real physics)"
-            )
-        self.scene = TaskScene(task, seed, image_size, scene)
-        controller = Controller(config.controller, arm=self.scene.arm)
-        self.scene.attach(controller)
-        self.server = SimServer(config, controller=controller)
-        self._camera_port = camera_port
-        self.camera: CameraServer | None = None
-
-    @property
-    def camera_port(self) -> int:
-        """The camera endpoint's port (after `start`)."""
-        if self.camera is None:
-            raise ConfigError("the task simulator is not started")
-        port: int = self.camera.port
-        return port
-
-    def start(self) -> None:
-        """Listen on every port and start the controller."""
-        from lifd.control.sim_camera import CameraServer
-
-        self.server.start()
-        try:
-            self.camera = CameraServer(
-                self.scene, self.server.call, self.server.config.host, self._camera_port
-            )
-        except OSError:
-            self.server.close()
-            raise
-
-    def close(self) -> None:
-        """Stop the camera endpoint and the simulator (idempotent)."""
-        if self.camera is not None:
-            self.camera.close()
-            self.camera = None
-        self.server.close()
-
-    def __enter__(self) -> TaskSimulator:
-        """Start and return the simulator."""
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        """Close the simulator."""
-        self.close()
-
-
-def with_task_physics(config: ServerConfig) -> ServerConfig:
-    """The same `ServerConfig` with ``dynamic`` physics (what a task scene needs)."""
-    from dataclasses import replace
-
-    return replace(config, controller=replace(config.controller, physics="dynamic"))

@@ -560,7 +560,7 @@ class SimArm:
         config: scene options (TCP offset, gripper, timestep); with ``world``, the options
             that world was built from.
         world: an already compiled scene holding this arm, ``(model, data, handles)``, e.g. a
-            task world of `lifd.envs.ur5e.world.TaskWorld` (`lifd.control.sim_task`); its
+            task world of `lifd.envs.ur5e.world.TaskWorld` (`lifd.sim.task`); its
             state is used as it is. Only ``"dynamic"`` steps the whole world (objects move);
             ``"ideal"`` would leave them frozen, so a world requires ``"dynamic"``.
     """

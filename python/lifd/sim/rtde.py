@@ -16,20 +16,35 @@ import random
 import socket
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar
+from typing import ClassVar, Protocol
 
 from lifd.control import rtde_wire as w
-from lifd.control import sim_timing
 from lifd.control.rtde_wire import PackageType as T
-from lifd.control.sim_controller import realtime_thread
-from lifd.control.sim_state import OUTPUT_GETTERS, Getter, Snapshot
-
-if TYPE_CHECKING:
-    from lifd.control.sim_server import SimServer
+from lifd.sim import timing as sim_timing
+from lifd.sim.controller import Controller, realtime_thread
+from lifd.sim.faults import FaultConfig
+from lifd.sim.state import OUTPUT_GETTERS, Getter, Snapshot
 
 log = logging.getLogger("lifd.sim")
+
+
+class SessionHost(Protocol):
+    """What a session needs of its server (`lifd.sim.server.SimServer` is one)."""
+
+    controller: Controller
+    faults: FaultConfig
+    silent_until: float
+    delay_line: DelayLine
+
+    def claim_inputs(self, session: RtdeSession, names: Iterable[str]) -> set[str]:
+        """Take the input fields ``names`` for ``session``; returns those owned by another."""
+        ...
+
+    def drop_session(self, session: RtdeSession) -> None:
+        """Forget ``session`` and release its input fields."""
+        ...
 
 
 # --- RTDE sessions -----------------------------------------------------------------------------
@@ -75,7 +90,7 @@ class _Output:
 class RtdeSession:
     """One RTDE connection: its protocol version, recipes, start state and input fields."""
 
-    def __init__(self, server: SimServer, sock: socket.socket, sid: int) -> None:
+    def __init__(self, server: SessionHost, sock: socket.socket, sid: int) -> None:
         self.server = server
         self.sock = sock
         self.sid = sid

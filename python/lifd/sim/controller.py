@@ -26,12 +26,14 @@ import time
 from array import array
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from lifd.control.rtde_wire import Value
-from lifd.control.sim_robot import (
+from lifd.envs.ur5e import model as ur5e
+from lifd.errors import ConfigError
+from lifd.sim.robot import (
     CURRENT_PER_TORQUE,
     DEFAULT_SERVO_ACCEL,
     MotionGenerator,
@@ -39,7 +41,7 @@ from lifd.control.sim_robot import (
     SimArm,
     Vec,
 )
-from lifd.control.sim_state import (
+from lifd.sim.state import (
     E_SERIES,
     ESTOP_DECEL,
     SAFETY_BITS,
@@ -51,13 +53,21 @@ from lifd.control.sim_state import (
     Series,
     Snapshot,
 )
-from lifd.envs.ur5e import model as ur5e
-from lifd.errors import ConfigError
-
-if TYPE_CHECKING:
-    from lifd.control.sim_programs import Program
 
 log = logging.getLogger("lifd.sim")
+
+
+class Program(Protocol):
+    """What the controller runs: one `tick` per controller tick while PLAYING."""
+
+    def start(self, ctl: Controller) -> None:
+        """Called once when the program is loaded (before its first tick)."""
+
+    def tick(self, ctl: Controller) -> bool:
+        """One controller tick; False ends the program (runtime_state 1)."""
+
+    def halt(self, ctl: Controller) -> None:
+        """Called when the program ends or is stopped (clear its outputs)."""
 
 
 # --- the controller ---------------------------------------------------------------------------
@@ -112,7 +122,7 @@ class Controller:
     Args:
         config: options; None uses the defaults (e-Series, ideal physics).
         arm: the arm to drive; None builds the bare `SimArm` of ``config``. A task scene
-            (`lifd.control.sim_task`) passes the arm of its tabletop world.
+            (`lifd.sim.task`) passes the arm of its tabletop world.
     """
 
     def __init__(self, config: ControllerConfig | None = None, arm: SimArm | None = None) -> None:

@@ -36,25 +36,9 @@ from __future__ import annotations
 
 import math
 import re
-from typing import TYPE_CHECKING, Protocol
 
-from lifd.control.sim_robot import SERVO_GAIN_RANGE, SERVO_LOOKAHEAD_RANGE
-
-if TYPE_CHECKING:
-    from lifd.control.sim_controller import Controller
-
-
-class Program(Protocol):
-    """What the controller runs: one `tick` per controller tick while PLAYING."""
-
-    def start(self, ctl: Controller) -> None:
-        """Called once when the program is loaded (before its first tick)."""
-
-    def tick(self, ctl: Controller) -> bool:
-        """One controller tick; False ends the program (runtime_state 1)."""
-
-    def halt(self, ctl: Controller) -> None:
-        """Called when the program ends or is stopped (clear its outputs)."""
+from lifd.sim.controller import Controller, Program
+from lifd.sim.robot import SERVO_GAIN_RANGE, SERVO_LOOKAHEAD_RANGE
 
 
 def _clamp(x: float, lo: float, hi: float) -> float:

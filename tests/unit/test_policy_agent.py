@@ -11,10 +11,10 @@ import pytest
 import torch
 
 from lifd.config import LifdConfig, apply_overrides, preset
-from lifd.do.agent import LifdPolicy
 from lifd.do.language import LanguageEncoder
 from lifd.errors import InvalidDtypeError, InvalidInputError, NonFiniteError, ShapeError
 from lifd.model import LifdModel
+from lifd.policy.agent import LifdPolicy
 
 INSTRUCTION = "pick up the red block"
 
