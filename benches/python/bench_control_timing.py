@@ -305,7 +305,8 @@ def run_lifd(seconds: float, frequency: float, spin: bool, rt_priority: int = 0)
     """Our loop (thread at SCHED_FIFO ``rt_priority``, 0: normal); window and stats, or
     ``available: False``."""
     try:
-        from lifd.control.robot import ControlLimits, RobotError, UR5eController
+        from lifd.control.robot import ControlLimits, UR5eController
+        from lifd.errors import RobotError
     except ImportError as e:
         return {"available": False, "why": f"lifd.control.robot: {e}"}
     import rtde_receive

@@ -357,7 +357,7 @@ class TeacherConfig(ConfigSection):
     predictor_hidden: int = 512
     # Amplitude of the fixed patch-position code added to the cross-attention keys (ours; 0 turns
     # it off). Without it the queries' attention over all view tokens starts uniform and S*
-    # loses where objects are (measured; see lifd.look.teacher).
+    # loses where objects are (docs/experiments.md).
     key_position_scale: float = 10.0
     # Training views, anchor (the policy camera) first; n = len(view_names) = 7 (paper
     # appendix B). Subsets always contain the anchor; curriculum level k adds k - 1 support views
@@ -485,10 +485,7 @@ class FocusConfig(ConfigSection):
     # Weight of an auxiliary loss while Focus trains (ours; lifd.train.policy): a linear map from
     # vec(Z_t) must reconstruct the standardised scene tokens (mean squared error per element),
     # so the slots keep what the completed scene says about where things are. The paper trains
-    # the slots from the policy loss alone: 0. Measured on the demo (OM, 180 demos, the same 20
-    # episodes, December 2026): 5/20 successes without, 6/20 with weight 1 (the same five and
-    # one more; a variant drawing separate slots for the loss: 7/20, and 3/10 -> 4/10 on 10
-    # episodes of an earlier run).
+    # the slots from the policy loss alone: 0 (docs/experiments.md has the comparison).
     reconstruction_weight: float = 1.0
 
     def _validate(self) -> None:
@@ -530,15 +527,10 @@ class PolicyConfig(ConfigSection):
     # every step (all in the coding of the step's own proprioception), eq. 8's L1 covers them
     # all, and the stateful policy executes the average of every prediction made for the
     # current step (temporal ensembling), the prediction made i steps ago weighted
-    # exp(-ensemble_decay * i). 1 is eq. 7 as written: one action per step. 8 (ACT and
-    # Diffusion Policy predict 8-100 steps ahead): on OM at the demo's scale the closest
-    # approach of 10 matched rollouts fell from 7.4 to 4.9 cm (and 7.8 to 6.8 with the fixed
-    # put-down spot) against one action per step (December 2026). ensemble_decay 1 (the
-    # newest prediction weighs 1, the one before 0.37, then 0.14, ...): on the demo's OM model
-    # (DART demos, which teach corrections) 25/60 matched episodes succeeded against 21/60
-    # with 0.01 (nearly the plain average of the last 8, whose lag damps the corrections);
-    # on 20 episodes 0.3 / 1 / 3 gave 9 / 11 / 7 clean and 10 / 12 / 11 under 30 % occlusion
-    # against 9 and 7 (December 25 2026).
+    # exp(-ensemble_decay * i). 1 is eq. 7 as written: one action per step; ACT and Diffusion
+    # Policy predict 8-100 steps ahead. A decay of 1 weighs the newest prediction most (1, then
+    # 0.37, 0.14, ...), so the corrections DART demos teach are not damped by the lag of a plain
+    # average (docs/experiments.md has the measurements behind both defaults).
     chunk: int = 8
     ensemble_decay: float = 1.0
 

@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lifd.data.generate import GenerateConfig, GenerationError, generate
+from lifd.data.generate import GenerateConfig, generate
 from lifd.data.schema import DemoReader
 from lifd.envs.render import ViewFrames
-from lifd.errors import StoreIOError
+from lifd.errors import GenerationError, StoreIOError
 
 # Spawning workers costs seconds (each imports numpy, MuJoCo and lifd afresh).
 pytestmark = pytest.mark.slow

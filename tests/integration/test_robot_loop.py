@@ -26,8 +26,8 @@ import pytest
 
 pytest.importorskip("mujoco")
 
-from lifd.control.robot import ControlLimits, RobotFaultError, UR5eController
-from lifd.errors import InvalidInputError, NonFiniteError
+from lifd.control.robot import ControlLimits, UR5eController
+from lifd.errors import InvalidInputError, NonFiniteError, RobotFaultError
 
 pytestmark = pytest.mark.robot
 

@@ -7,12 +7,12 @@ import pytest
 
 from lifd.cli.main import main
 from lifd.data import store as store_module
-from lifd.data.generate import GenerateConfig, GenerationError, demo_seed, generate
+from lifd.data.generate import GenerateConfig, demo_seed, generate
 from lifd.data.schema import DemoReader
 from lifd.envs.cameras import camera_from_world
 from lifd.envs.render import ViewFrames
 from lifd.envs.suite import get_suite, register_suite, suite_names
-from lifd.errors import ConfigError, StoreIOError
+from lifd.errors import ConfigError, GenerationError, StoreIOError
 
 
 class FakeEnv:
@@ -358,7 +358,7 @@ def test_a_store_records_its_action_noise_and_refuses_another(tmp_path):
 @pytest.mark.slow  # the UR5e physics alone takes seconds per episode
 def test_a_real_ur5e_demo(tmp_path):
     pytest.importorskip("mujoco")
-    from lifd.envs.render import GLUnavailableError
+    from lifd.errors import GLUnavailableError
 
     cfg = GenerateConfig(
         tasks=("LR",), demos=1, resolution=(48, 48), views=("front", "top"), view_every=10

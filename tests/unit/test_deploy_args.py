@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from lifd.cli.main import main
-from lifd.deploy.camera import CameraError, fit_image, open_camera
+from lifd.deploy.camera import fit_image, open_camera
 from lifd.deploy.policies import build_policy, check_checkpoint
 from lifd.deploy.runner import DeployConfig
-from lifd.errors import CheckpointError, ConfigError
+from lifd.errors import CameraError, CheckpointError, ConfigError
 from lifd.model import CHECKPOINT_FORMAT, CHECKPOINT_RECORD  # torch: paid at collection
 from lifd.policy.baselines import HoldPolicy
 

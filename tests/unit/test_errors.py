@@ -388,3 +388,33 @@ def test_linear_sum_assignment_never_panics(name: str, maximize: bool):
 )
 def test_summaries_never_panic(call: Callable[[], Any]):
     _safely(call)
+
+
+def test_every_exception_class_lives_in_lifd_errors():
+    """One hierarchy: an exception class defined anywhere else in the package is a defect."""
+    import importlib
+    import inspect
+    import pkgutil
+
+    import lifd
+    import lifd.errors
+
+    elsewhere = []
+    for info in pkgutil.walk_packages(lifd.__path__, "lifd."):
+        module = importlib.import_module(info.name)
+        for name, obj in vars(module).items():
+            if (
+                inspect.isclass(obj)
+                and issubclass(obj, BaseException)
+                and obj.__module__ == info.name
+                and info.name != "lifd.errors"
+            ):
+                elsewhere.append(f"{info.name}.{name}")
+    assert elsewhere == []
+    exported = {getattr(lifd.errors, n) for n in lifd.errors.__all__}
+    defined = {
+        obj
+        for obj in vars(lifd.errors).values()
+        if inspect.isclass(obj) and issubclass(obj, Exception) and obj.__module__ == "lifd.errors"
+    }
+    assert defined == exported

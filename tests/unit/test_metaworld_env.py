@@ -18,7 +18,7 @@ VIEW_RES = (128, 128)
 @pytest.fixture(scope="module")
 def env():
     from lifd.envs.metaworld import MetaWorldConfig, MetaWorldEnv
-    from lifd.envs.render import GLUnavailableError
+    from lifd.errors import GLUnavailableError
 
     e = MetaWorldEnv("reach-v3", MetaWorldConfig(resolution=POLICY_RES, view_resolution=VIEW_RES))
     try:

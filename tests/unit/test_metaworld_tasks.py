@@ -106,7 +106,7 @@ def test_config_and_action_errors():
 @needs_metaworld
 def test_suite_builds_observes_and_reports():
     from lifd.envs.metaworld import MetaWorldEnv, MetaWorldSuite
-    from lifd.envs.render import GLUnavailableError
+    from lifd.errors import GLUnavailableError
 
     suite = MetaWorldSuite()
     assert suite.tasks() == mw_tasks.TASKS

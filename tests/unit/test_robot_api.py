@@ -158,7 +158,8 @@ def test_native_loop_checks_rt_priority_before_connecting(bad):
 
 _CONNECT_AT_PRIORITY = """
 import sys
-from lifd.control.robot import ControlLimits, RobotConnectionError, UR5eController
+from lifd.control.robot import ControlLimits, UR5eController
+from lifd.errors import RobotConnectionError
 try:
     UR5eController("127.0.0.1", rtde_port=int(sys.argv[1]), connect_timeout=0.5,
                    limits=ControlLimits(rt_priority=20))

@@ -368,7 +368,7 @@ def test_gymnasium_env_checker_and_registration():
 
 
 def test_rgb_observation_and_views():
-    from lifd.envs.render import GLUnavailableError
+    from lifd.errors import GLUnavailableError
 
     cfg = EnvConfig(rgb=True, scene=SceneConfig(image_size=(64, 48), view_size=(32, 32)))
     env = UR5eTabletopEnv("HTR", cfg, render_mode="rgb_array")

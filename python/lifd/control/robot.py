@@ -42,7 +42,15 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from lifd import _core
-from lifd.errors import ConfigError, InvalidInputError, LifdError, NonFiniteError, ShapeError
+from lifd.errors import (
+    ConfigError,
+    InvalidInputError,
+    NonFiniteError,
+    RobotConnectionError,
+    RobotError,
+    RobotFaultError,
+    ShapeError,
+)
 
 Frame = Literal["tcp", "joint"]
 FloatArray = NDArray[np.float64]
@@ -57,21 +65,6 @@ __all__ = [
     "UR5eController",
     "resolve_target",
 ]
-
-
-class RobotError(LifdError):
-    """A failure of the robot connection or the control loop."""
-
-
-class RobotConnectionError(RobotError, ConnectionError):
-    """The controller cannot be reached, breaks the protocol, or the connection was lost."""
-
-
-class RobotFaultError(RobotError, RuntimeError):
-    """The loop is faulted (protective stop, program stopped, stream silent, ...) or closed.
-
-    `UR5eController.rearm` clears a fault once the robot is ready.
-    """
 
 
 def _gripper_register(value: object) -> int | None:

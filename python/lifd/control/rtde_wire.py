@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from enum import IntEnum
 from typing import NamedTuple
 
-from lifd.errors import InvalidInputError
+from lifd.errors import RtdeWireError
 
 __all__ = [
     "FIELD_TYPES",
@@ -85,10 +85,6 @@ IN_USE = "IN_USE"
 
 Value = bool | int | float | tuple[float, ...] | tuple[int, ...]
 """One field's value: a scalar, or a tuple for the VECTOR types."""
-
-
-class RtdeWireError(InvalidInputError):
-    """Bytes that break the RTDE wire format (bad size field, short payload, bad recipe)."""
 
 
 class PackageType(IntEnum):

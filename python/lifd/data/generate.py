@@ -52,7 +52,7 @@ from lifd.envs.suite import (
     load_suite,
     suite_entry,
 )
-from lifd.errors import ConfigError, LifdError, SchemaMismatchError, StoreIOError
+from lifd.errors import ConfigError, GenerationError, SchemaMismatchError, StoreIOError
 
 __all__ = [
     "EpisodeData",
@@ -63,10 +63,6 @@ __all__ = [
     "generate",
     "record_episode",
 ]
-
-
-class GenerationError(LifdError, RuntimeError):
-    """Demo generation stopped (a worker died, the disk is full); finished episodes are kept."""
 
 
 def demo_seed(base_seed: int, task: str, index: int) -> int:

@@ -27,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 
 from lifd.control.camera_wire import read_reply
-from lifd.errors import ConfigError, LifdError
+from lifd.errors import CameraError, ConfigError
 
 __all__ = [
     "CameraError",
@@ -40,10 +40,6 @@ __all__ = [
 ]
 
 Image = npt.NDArray[np.uint8]
-
-
-class CameraError(LifdError, ConnectionError):
-    """The image source cannot be opened or stopped delivering frames."""
 
 
 @dataclass(frozen=True)

@@ -19,15 +19,11 @@ from typing import Protocol
 
 from lifd.control import rtde_wire as w
 from lifd.control.registers import GRIPPER_INPUT, GRIPPER_OUTPUT
-from lifd.errors import InvalidInputError, LifdError, NonFiniteError
+from lifd.errors import GripperError, InvalidInputError, NonFiniteError
 
 __all__ = ["Gripper", "GripperError", "NoGripper", "RtdeGripper"]
 
 T = w.PackageType
-
-
-class GripperError(LifdError, ConnectionError):
-    """The gripper's RTDE session cannot be set up or broke."""
 
 
 class Gripper(Protocol):

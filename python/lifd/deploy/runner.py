@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from lifd.control.robot import ControlLimits, RobotFaultError, UR5eController
+from lifd.control.robot import ControlLimits, UR5eController
 from lifd.deploy.camera import CameraSource, SimCamera, fit_image, open_camera
 from lifd.deploy.gripper import Gripper, NoGripper, RtdeGripper
 from lifd.deploy.options import SIM_SILENCE_FAULT, DeployConfig
@@ -44,7 +44,7 @@ from lifd.deploy.policies import build_policy
 from lifd.deploy.recorder import DeployRecorder
 from lifd.deploy.report import DeployResult, EpisodeOutcome, summarize, write_json
 from lifd.deploy.timing import check_action, stamp_actions
-from lifd.errors import ConfigError, InvalidInputError, LifdError, NonFiniteError
+from lifd.errors import ConfigError, InvalidInputError, LifdError, NonFiniteError, RobotFaultError
 from lifd.policy.protocol import Policy
 
 __all__ = ["DeployConfig", "DeployResult", "EpisodeOutcome", "deploy"]
@@ -291,8 +291,7 @@ def _warm_up(policy: Policy, size: tuple[int, int], instruction: str | None) -> 
 
 
 def _is_connection(exc: LifdError) -> bool:
-    from lifd.control.robot import RobotConnectionError
-    from lifd.deploy.gripper import GripperError
+    from lifd.errors import GripperError, RobotConnectionError
 
     return isinstance(exc, RobotConnectionError | GripperError)
 

@@ -49,7 +49,7 @@ from lifd.envs.cameras import (
     project,
     unproject,
 )
-from lifd.errors import InvalidInputError, LifdError, ShapeError
+from lifd.errors import GLUnavailableError, InvalidInputError, ShapeError
 
 __all__ = [
     "BodyPoints",
@@ -79,10 +79,6 @@ PRIMITIVE_STACKS = 8
 
 _MjrRect: TypeAlias = Any  # mujoco.MjrRect
 _GLContext: TypeAlias = Any  # mujoco.GLContext (EGL, OSMesa or GLFW)
-
-
-class GLUnavailableError(LifdError, RuntimeError):
-    """No OpenGL context can be created (no display, no EGL/OSMesa driver)."""
 
 
 # --------------------------------------------------------------------------------------------

@@ -34,7 +34,7 @@ from lifd.envs.metaworld.env import (
 )
 from lifd.envs.metaworld.experts import MetaWorldExpert
 from lifd.envs.metaworld.rig import TABLE_CENTER, metaworld_rig
-from lifd.envs.metaworld.sim import MetaWorldUnavailableError, available, unavailable_reason
+from lifd.envs.metaworld.sim import available, unavailable_reason
 from lifd.envs.metaworld.suite import MetaWorldSuite
 from lifd.envs.metaworld.tasks import (
     INSTRUCTIONS,
@@ -46,6 +46,7 @@ from lifd.envs.metaworld.tasks import (
     reliable_tasks,
     resolve_task,
 )
+from lifd.errors import MetaWorldUnavailableError
 
 __all__ = [
     "INSTRUCTIONS",

@@ -35,7 +35,7 @@ import numpy.typing as npt
 
 from lifd.envs.cameras import CameraRig
 from lifd.envs.metaworld.tasks import resolve_task
-from lifd.errors import ConfigError
+from lifd.errors import MetaWorldUnavailableError
 
 __all__ = [
     "MetaWorldUnavailableError",
@@ -48,10 +48,6 @@ __all__ = [
 
 _WELD_RESET = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0])
 """MetaWorld's mocap weld row: anchor (3), relative position (3), quaternion (4), torquescale."""
-
-
-class MetaWorldUnavailableError(ConfigError):
-    """The ``metaworld`` package cannot be imported (install ``requirements-nodeps.txt``)."""
 
 
 @functools.cache
