@@ -36,6 +36,7 @@ lint-rust:
 lint-python:
 	$(VENV)/ruff check python tests benches
 	$(VENV)/ruff format --check python tests benches
+	$(VENV)/lint-imports --no-cache --no-logo
 
 typecheck: ## mypy strict on python/lifd and stubtest of lifd._core
 	$(VENV)/mypy
