@@ -39,8 +39,9 @@ from typing import Literal
 import mujoco  # type: ignore[import-untyped]
 import numpy as np
 
+from lifd import _core
 from lifd.envs.ur5e import model as ur5e
-from lifd.errors import ConfigError
+from lifd.errors import ConfigError, LifdError
 
 FloatArray = ur5e.FloatArray
 Vec = list[float]
@@ -209,42 +210,30 @@ class Kinematics:
             jac[:, i] = self.twist(rots, poss, point, unit, 6)
         return jac
 
-    def inverse(
-        self, pose: Sequence[float], q_near: Sequence[float], tol: float = 1e-10, max_iter: int = 60
-    ) -> Vec | None:
-        """Joint angles reaching a TCP pose, by damped Gauss-Newton from ``q_near``.
+    def inverse(self, pose: Sequence[float], q_near: Sequence[float]) -> Vec | None:
+        """Joint angles reaching a TCP pose: the Rust analytic solver's branch nearest ``q_near``.
 
-        Seeding with the current joints keeps the solution on the current branch (as
-        ``get_inverse_kin(x, qnear)`` does); 2-3 iterations suffice when the pose moved by
-        one tick.
+        The one UR5e inverse kinematics of lifd (``lifd._core.ur5e_inverse_nearest``, the
+        control loop's own): the TCP pose is turned into the flange pose it implies, and of the
+        solutions the one nearest the seed (per joint, within a turn) is returned, as
+        ``get_inverse_kin(x, qnear)`` does on a controller.
 
         Args:
             pose: (6,) target TCP pose (x, y, z, rx, ry, rz).
             q_near: (6,) seed joint angles [rad].
-            tol: position [m] and rotation [rad] tolerance.
-            max_iter: iteration limit.
 
         Returns:
-            (6,) joint angles, or None when it did not converge (unreachable pose).
+            (6,) joint angles, or None for a pose out of reach (or not finite).
         """
         goal_r = rotvec_to_matrix(pose[3:])
-        q = np.array(q_near, dtype=np.float64)
-        for _ in range(max_iter):
-            rots, poss, rot, pos = self.tcp(q.tolist())
-            rel = _mat_mul(goal_r, [list(c) for c in zip(*rot, strict=True)])
-            err = np.array([pose[k] - pos[k] for k in range(3)] + matrix_to_rotvec(rel))
-            worst = float(np.max(np.abs(err)))
-            if worst < tol:
-                out: Vec = q.tolist()
-                return out
-            jac = self.jacobian(rots, poss, pos)
-            lam2 = 1e-6 if worst > 1e-3 else 1e-14
-            dq = jac.T @ np.linalg.solve(jac @ jac.T + lam2 * np.eye(6), err)
-            step = float(np.max(np.abs(dq)))
-            if step > 0.5:  # stay inside the region where the linearisation holds
-                dq *= 0.5 / step
-            q += dq
-        return None
+        r_flange = _mat_mul(goal_r, [list(c) for c in zip(*self._r_off, strict=True)])
+        off = _mat_vec(r_flange, self._p_off)
+        flange = [pose[i] - off[i] for i in range(3)] + matrix_to_rotvec(r_flange)
+        try:
+            q = _core.ur5e_inverse_nearest(flange, [float(v) for v in q_near])
+        except LifdError:
+            return None
+        return [float(v) for v in q]
 
 
 # --- servoj -----------------------------------------------------------------------------------

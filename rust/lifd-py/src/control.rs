@@ -1,5 +1,7 @@
 //! UR5e kinematics for Python: the analytic forward and nearest-solution inverse kinematics of
-//! the Rust control loop, so Python code (tests, the simulated worlds) uses the same solver.
+//! the Rust control loop; the simulated UR5e (`lifd.sim.robot.Kinematics.inverse`) uses the same
+//! solver. The tabletop worlds solve differential IK on their MuJoCo model instead
+//! (`lifd.envs.ur5e.ik`): it drives the gripper site of the simulated body itself.
 
 use lifd_core::control::kinematics::{self, Pose};
 use lifd_core::Error;

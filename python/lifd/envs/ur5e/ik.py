@@ -13,9 +13,10 @@ quadratically to rounding error. Joint limits clip every iterate. Warm-starting 
 solution (as the environment does at every control step) keeps the arm on one branch (elbow up,
 wrist as it was) and needs 1-3 iterations.
 
-It works on its own scratch ``MjData``, so solving never disturbs the simulation. The Rust
-analytic UR5e IK of the control layer will replace it; the interface (a base-frame pose in, joint
-angles and the residual out) stays.
+It works on its own scratch ``MjData``, so solving never disturbs the simulation. It is the
+worlds' IK because it solves on the simulated body itself (any site, the model's own joint
+limits); the analytic solver of the Rust control loop (``lifd._core.ur5e_inverse_nearest``) is
+lifd's other UR5e IK, used by the real-arm loop and the simulated controller (`lifd.sim.robot`).
 """
 
 from __future__ import annotations
