@@ -22,13 +22,12 @@ paper is silent and we chose).
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import itertools
 import json
 import math
 import os
-import tempfile
+import reprlib
 import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -38,6 +37,7 @@ from typing import Any, ClassVar, Literal, TypeVar
 import yaml
 
 from lifd.errors import ConfigError
+from lifd.files import write_text_atomic
 
 __all__ = [
     "PRESETS",
@@ -66,6 +66,30 @@ _SectionT = TypeVar("_SectionT", bound="ConfigSection")
 
 # The seven training views of paper appendix B, anchor first.
 _VIEWS: tuple[str, ...] = ("front", "top", "back", "left", "right", "front_left", "front_right")
+
+
+# --------------------------------------------------------------------------------------------
+# Values in error messages: bounded, whatever a file or an override holds.
+# --------------------------------------------------------------------------------------------
+
+_SHOWN_CHARS = 200
+"""The most characters of one value that an error message shows."""
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel = 3
+_REPR.maxlist = _REPR.maxtuple = _REPR.maxdict = _REPR.maxset = 8
+_REPR.maxstring = _REPR.maxother = _REPR.maxlong = 120
+
+
+def _show(value: object) -> str:
+    """``repr(value)`` cut to a few hundred characters (containers, strings and ints alike)."""
+    try:
+        text = _REPR.repr(value)
+    except ValueError:  # an int too long for str(), which reprlib still converts whole
+        text = f"<{type(value).__name__} too long to show>"
+    if len(text) > _SHOWN_CHARS:
+        text = text[: _SHOWN_CHARS - 3] + "..."
+    return text
 
 
 # --------------------------------------------------------------------------------------------
@@ -123,7 +147,7 @@ def _coerce(value: object, tp: object, path: str) -> object:
             except OverflowError:
                 number = math.inf
             if not math.isfinite(number):
-                raise ConfigError(f"{path} must be a finite number, got {value!r}")
+                raise ConfigError(f"{path} must be a finite number, got {_show(value)}")
             return number
     elif tp is str:
         if isinstance(value, str):
@@ -143,7 +167,9 @@ def _coerce(value: object, tp: object, path: str) -> object:
     hint = ""
     if tp is float and isinstance(value, str) and _parses_as_float(value):
         hint = " (YAML 1.1 reads a number without a dot, like 1e-4, as a string: write 1.0e-4)"
-    raise ConfigError(f"{path} must be {_describe(tp)}, got {type(value).__name__} {value!r}{hint}")
+    raise ConfigError(
+        f"{path} must be {_describe(tp)}, got {type(value).__name__} {_show(value)}{hint}"
+    )
 
 
 def _parses_as_float(text: str) -> bool:
@@ -191,7 +217,7 @@ class ConfigSection:
 
     def _require(self, ok: bool, name: str, requirement: str) -> None:
         if not ok:
-            raise ConfigError(f"{self._path(name)} {requirement}, got {getattr(self, name)!r}")
+            raise ConfigError(f"{self._path(name)} {requirement}, got {_show(getattr(self, name))}")
 
     def _positive(self, *names: str) -> None:
         for name in names:
@@ -819,7 +845,7 @@ def preset(name: str) -> LifdConfig:
         ConfigError: ``name`` is not a preset.
     """
     if name not in PRESETS:
-        raise ConfigError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}")
+        raise ConfigError(f"unknown preset {_show(name)}; valid presets: {', '.join(PRESETS)}")
     return _BUILDERS[name]()
 
 
@@ -894,7 +920,7 @@ def _merge(
         if not isinstance(key, str) or key not in names:
             where = f"in {prefix!r}" if prefix else "at the top level"
             raise ConfigError(
-                f"unknown config key {_join(prefix, str(key))!r}; valid keys {where}: "
+                f"unknown config key {_show(_join(prefix, str(key)))}; valid keys {where}: "
                 f"{', '.join(names + list(extra_keys))}"
             )
     changes: dict[str, object] = {}
@@ -905,7 +931,8 @@ def _merge(
         if isinstance(current, ConfigSection):
             if not isinstance(value, Mapping):
                 raise ConfigError(
-                    f"{path} must be a mapping of its fields, got {type(value).__name__} {value!r}"
+                    f"{path} must be a mapping of its fields, "
+                    f"got {type(value).__name__} {_show(value)}"
                 )
             changes[key] = _merge(current, value, path)
         else:
@@ -920,6 +947,77 @@ def _join(prefix: str, key: str) -> str:
 # --------------------------------------------------------------------------------------------
 # Files
 # --------------------------------------------------------------------------------------------
+
+
+_MAX_DEPTH = 16
+"""Nesting a config file or an override value may have (a real config needs four levels)."""
+
+
+class _RefusedError(Exception):
+    """YAML that a config refuses (an anchor, an alias, too deep); the message has the line."""
+
+
+class _ConfigLoader(yaml.SafeLoader):
+    """Safe YAML loader that refuses anchors and aliases and nesting beyond `_MAX_DEPTH`.
+
+    Aliases let a few hundred bytes expand into gigabytes ("billion laughs"); a config never
+    needs them. The depth check runs before the composer recurses, so no document can exhaust
+    the interpreter's stack.
+    """
+
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self._depth = 0
+
+    def compose_node(self, parent: yaml.Node | None, index: int) -> yaml.Node | None:
+        """Compose one node after checking it carries no anchor or alias and is not too deep."""
+        event: yaml.Event = self.peek_event()  # type: ignore[no-untyped-call]
+        line = event.start_mark.line + 1 if event.start_mark is not None else 0
+        if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None) is not None:
+            raise _RefusedError(
+                f"line {line}: YAML anchors and aliases (&name, *name, <<: *name) are not "
+                "allowed in a config; write the value out"
+            )
+        self._depth += 1
+        try:
+            if self._depth > _MAX_DEPTH:
+                raise _RefusedError(f"line {line}: nested deeper than {_MAX_DEPTH} levels")
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+
+def _parse_yaml(text: str) -> object:
+    """Parse YAML with `_ConfigLoader`.
+
+    Raises:
+        _RefusedError: An anchor, an alias or too deep a nesting.
+        yaml.YAMLError: Malformed YAML.
+        ValueError: An integer too long to convert.
+    """
+    loader = _ConfigLoader(text)
+    try:
+        return loader.get_single_data()
+    finally:
+        loader.dispose()
+
+
+def _parse_json(text: str) -> object:
+    """Parse JSON, refusing nesting beyond `_MAX_DEPTH` (checked without recursion)."""
+    try:
+        data: object = json.loads(text)
+    except RecursionError:
+        raise _RefusedError(f"nested deeper than {_MAX_DEPTH} levels") from None
+    stack: list[tuple[object, int]] = [(data, 1)]
+    while stack:
+        node, depth = stack.pop()
+        if depth > _MAX_DEPTH:
+            raise _RefusedError(f"nested deeper than {_MAX_DEPTH} levels")
+        children = (
+            node.values() if isinstance(node, dict) else node if isinstance(node, list) else ()
+        )
+        stack.extend((child, depth + 1) for child in children)
+    return data
 
 
 class _YamlDumper(yaml.SafeDumper):
@@ -945,19 +1043,19 @@ def _format_of(path: Path) -> Literal["yaml", "json"]:
 
 
 def save(cfg: LifdConfig, path: str | os.PathLike[str]) -> None:
-    """Write a config to a YAML or JSON file, atomically.
+    """Write a config to a YAML or JSON file, atomically (:func:`lifd.files.write_text_atomic`).
 
-    The text goes to a temporary file in the same directory, which then replaces ``path`` with
-    :func:`os.replace`; a reader never sees a half-written file, and a failure leaves the old
-    file (if any) in place and no temporary file behind.
+    A reader never sees a half-written file, and a failure leaves the old file (if any) in
+    place and no temporary file behind. The file's permissions follow the user's umask, as a
+    file created by :func:`open` would.
 
     Args:
         cfg: The config to write.
         path: Destination; the suffix picks the format (``.yaml``/``.yml`` or ``.json``).
 
     Raises:
-        ConfigError: The suffix is none of the supported ones.
-        OSError: The file cannot be written (for example, its directory does not exist).
+        ConfigError: The suffix is none of the supported ones, or the folder does not exist.
+        OSError: The file cannot be written (no permission, the disk is full).
     """
     target = Path(path)
     data = to_dict(cfg)
@@ -965,19 +1063,12 @@ def save(cfg: LifdConfig, path: str | os.PathLike[str]) -> None:
         text = json.dumps(data, indent=2) + "\n"
     else:
         text = yaml.dump(data, Dumper=_YamlDumper, sort_keys=False, default_flow_style=False)
-    mode = target.stat().st_mode & 0o777 if target.exists() else 0o644
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, mode)
-        os.replace(tmp, target)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    if not target.parent.is_dir():
+        raise ConfigError(
+            f"cannot save config {str(target)!r}: its folder {str(target.parent)!r} "
+            "does not exist or is not a folder"
+        )
+    write_text_atomic(target, text)
 
 
 def load(path: str | os.PathLike[str]) -> LifdConfig:
@@ -1005,9 +1096,13 @@ def load(path: str | os.PathLike[str]) -> LifdConfig:
     except (OSError, UnicodeDecodeError) as e:
         raise ConfigError(f"cannot read config file {str(source)!r}: {e}") from e
     try:
-        data = json.loads(text) if fmt == "json" else yaml.safe_load(text)
+        data = _parse_json(text) if fmt == "json" else _parse_yaml(text)
+    except _RefusedError as e:
+        raise ConfigError(f"config file {str(source)!r}: {e}") from None
     except (json.JSONDecodeError, yaml.YAMLError) as e:
         raise ConfigError(f"config file {str(source)!r} is not valid {fmt.upper()}: {e}") from e
+    except ValueError as e:  # an integer with more digits than int() converts
+        raise ConfigError(f"config file {str(source)!r}: {e}") from None
     if not isinstance(data, dict):
         raise ConfigError(
             f"config file {str(source)!r} must hold a mapping, got {type(data).__name__}"
@@ -1026,7 +1121,7 @@ def load(path: str | os.PathLike[str]) -> LifdConfig:
 def apply_overrides(cfg: LifdConfig, overrides: Sequence[str]) -> LifdConfig:
     """Apply ``section.field=value`` overrides, as given on a command line.
 
-    Each value is parsed with :func:`yaml.safe_load` (``true``, ``4``, ``0.5``, ``[0, 4, 8]``) and
+    Each value is parsed as safe YAML (``true``, ``4``, ``0.5``, ``[0, 4, 8]``; no anchors) and
     checked against the field's type. For convenience a ``str`` field takes the raw text when
     YAML reads something else (``name=2024``), and a ``float`` field takes text that Python
     reads as a float (``train.lr=1e-4``, which YAML 1.1 leaves a string). All overrides are
@@ -1045,20 +1140,22 @@ def apply_overrides(cfg: LifdConfig, overrides: Sequence[str]) -> LifdConfig:
             (the message quotes the override), or the overridden config is invalid.
     """
     if isinstance(overrides, str):
-        raise ConfigError(f"overrides must be a list of 'key=value' strings, got {overrides!r}")
+        raise ConfigError(
+            f"overrides must be a list of 'key=value' strings, got {_show(overrides)}"
+        )
     nested: dict[str, object] = {}
     for text in overrides:
         if not isinstance(text, str):
-            raise ConfigError(f"override {text!r} must be a 'key=value' string")
+            raise ConfigError(f"override {_show(text)} must be a 'key=value' string")
         key, sep, raw = text.partition("=")
         key = key.strip()
         if not sep or not key:
-            raise ConfigError(f"override {text!r} must have the form 'section.field=value'")
+            raise ConfigError(f"override {_show(text)} must have the form 'section.field=value'")
         try:
             parts, tp = _resolve(cfg, key)
             value = _coerce(_parse_value(raw, tp), tp, key)
         except ConfigError as e:
-            raise ConfigError(f"override {text!r}: {e}") from e
+            raise ConfigError(f"override {_show(text)}: {e}") from e
         level = nested
         for part in parts[:-1]:
             child = level.setdefault(part, {})
@@ -1068,7 +1165,7 @@ def apply_overrides(cfg: LifdConfig, overrides: Sequence[str]) -> LifdConfig:
     try:
         return _merge(cfg, nested, "")
     except ConfigError as e:
-        raise ConfigError(f"overrides {list(overrides)!r} give an invalid config: {e}") from e
+        raise ConfigError(f"overrides {_show(list(overrides))} give an invalid config: {e}") from e
 
 
 def _resolve(cfg: LifdConfig, key: str) -> tuple[list[str], object]:
@@ -1081,7 +1178,7 @@ def _resolve(cfg: LifdConfig, key: str) -> tuple[list[str], object]:
         if part not in names:
             where = f"in {prefix!r}" if prefix else "at the top level"
             raise ConfigError(
-                f"unknown config key {_join(prefix, part)!r}; valid keys {where}: "
+                f"unknown config key {_show(_join(prefix, part))}; valid keys {where}: "
                 f"{', '.join(names)}"
             )
         value = getattr(node, part)
@@ -1089,19 +1186,25 @@ def _resolve(cfg: LifdConfig, key: str) -> tuple[list[str], object]:
         if isinstance(value, ConfigSection):
             if last:
                 fields = ", ".join(f.name for f in dataclasses.fields(value))
-                raise ConfigError(f"{key!r} is a section; override one of its fields: {fields}")
+                raise ConfigError(
+                    f"{_show(key)} is a section; override one of its fields: {fields}"
+                )
             node = value
         elif not last:
-            raise ConfigError(f"{_join(prefix, part)!r} is a field, not a section")
+            raise ConfigError(f"{_show(_join(prefix, part))} is a field, not a section")
     # The loop returns or raises at the last part: a section there raises, a field ends it.
     return parts, _field_types(type(node))[parts[-1]]
 
 
 def _parse_value(raw: str, tp: object) -> object:
     try:
-        value = yaml.safe_load(raw)
+        value = _parse_yaml(raw)
+    except _RefusedError as e:
+        raise ConfigError(f"value {_show(raw)}: {e}") from None
     except yaml.YAMLError as e:
-        raise ConfigError(f"cannot parse value {raw!r}: {e}") from e
+        raise ConfigError(f"cannot parse value {_show(raw)}: {e}") from e
+    except ValueError as e:  # an integer with more digits than int() converts
+        raise ConfigError(f"value {_show(raw)}: {e}") from None
     if tp is str and not isinstance(value, str):
         return raw.strip()
     if tp is float and isinstance(value, str) and _parses_as_float(value):

@@ -6,6 +6,8 @@ import dataclasses
 import json
 import os
 import re
+import stat
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -627,3 +629,55 @@ def test_override_errors_name_the_field() -> None:
 def test_overrides_must_be_a_list_not_a_string() -> None:
     with pytest.raises(ConfigError, match="list"):
         apply_overrides(preset("tiny"), "imagine.dit_depth=4")
+
+
+@pytest.fixture
+def umask() -> Iterator[Callable[[int], None]]:
+    """Set the process umask for one test; the old one is restored afterwards."""
+    old = os.umask(0o022)
+    os.umask(old)
+
+    def set_umask(value: int) -> None:
+        os.umask(value)
+
+    yield set_umask
+    os.umask(old)
+
+
+@pytest.mark.parametrize("mask", [0o022, 0o077, 0o002])
+def test_every_atomic_write_follows_the_umask(
+    tmp_path: Path, umask: Callable[[int], None], mask: int
+) -> None:
+    import torch
+
+    from lifd.files import save_tensors_atomic, write_bytes_atomic, write_text_atomic
+
+    umask(mask)
+    expected = 0o666 & ~mask
+    save(preset("tiny"), tmp_path / "config.yaml")
+    save(preset("tiny"), tmp_path / "config.json")
+    write_bytes_atomic(tmp_path / "a.bin", b"x")
+    write_text_atomic(tmp_path / "record.json", "{}")
+    save_tensors_atomic({"w": torch.zeros(2)}, tmp_path / "w.safetensors")
+    modes = {p.name: stat.S_IMODE(p.stat().st_mode) for p in tmp_path.iterdir()}
+    assert modes == dict.fromkeys(modes, expected)
+    assert len(modes) == 5
+
+
+def test_replaced_files_keep_their_permissions(
+    tmp_path: Path, umask: Callable[[int], None]
+) -> None:
+    umask(0o022)
+    path = tmp_path / "config.yaml"
+    save(preset("tiny"), path)
+    path.chmod(0o640)
+    save(preset("base"), path)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o640
+
+
+def test_save_into_a_missing_folder_names_the_file_not_a_temp(tmp_path: Path) -> None:
+    target = tmp_path / "missing" / "cfg.yaml"
+    with pytest.raises(ConfigError, match="missing") as info:
+        save(preset("tiny"), target)
+    assert str(target) in str(info.value)
+    assert ".tmp" not in str(info.value)
