@@ -47,6 +47,7 @@ bench: setup ## criterion benches, then the Python side-by-side comparison
 	$(VENV)/python benches/python/bench_sci.py
 	$(VENV)/python benches/python/bench_buffer.py
 	$(VENV)/python benches/python/bench_encoder.py
+	$(VENV)/python benches/python/bench_imagine.py
 	$(VENV)/python benches/python/bench_render.py
 	$(VENV)/python benches/python/bench_act.py
 	$(VENV)/python benches/python/bench_train.py

@@ -22,31 +22,17 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import time
 
 import numpy as np
 import torch
+from machine import describe
 
 from lifd.config import preset
 from lifd.do.language import LanguageEncoder
 from lifd.model import LifdModel
 from lifd.policy.agent import LifdPolicy
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    gpu = torch.cuda.get_device_name() if torch.cuda.is_available() else "no GPU"
-    return (
-        f"{cpu}, {os.cpu_count()} cores, {gpu}, torch {torch.__version__}, "
-        f"{torch.get_num_threads()} intra-op threads"
-    )
 
 
 def load() -> str:
@@ -106,7 +92,7 @@ def main() -> None:
     naive = LifdPolicy(model, instruction, device=args.device, language=language, sampler="naive")
     obs = observations(8, cfg.encoder.image_size, cfg.policy.proprio_dim)
 
-    print(f"machine: {machine()}")
+    print(f"machine: {describe()}")
     print(f"before: {load()} (shared machine: other jobs run beside this one)")
     print(
         f"preset {cfg.name}: {cfg.encoder.image_size} px, N={cfg.num_tokens} "

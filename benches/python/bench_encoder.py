@@ -14,28 +14,17 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import subprocess
 import sys
 import time
 
 import torch
+from machine import describe
 
 from lifd.config import apply_overrides, preset
 from lifd.layers.attention import set_naive_attention
 from lifd.look.encoder import LookEncoder
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    gpu = torch.cuda.get_device_name() if torch.cuda.is_available() else "no GPU"
-    return f"{cpu}, {os.cpu_count()} cores, {gpu}, torch {torch.__version__}"
 
 
 def time_encode(encoder: LookEncoder, image: torch.Tensor, naive: bool, repeat: int) -> list[float]:
@@ -59,7 +48,7 @@ def time_encode(encoder: LookEncoder, image: torch.Tensor, naive: bool, repeat: 
 
 
 def latency(repeat: int, device: torch.device) -> None:
-    print(f"encode latency, one 224x224 image, {device} ({machine()})")
+    print(f"encode latency, one 224x224 image, {device} ({describe()})")
     print(f"{'preset':8s} {'attention':10s} {'p50 ms':>8s} {'p90 ms':>8s} {'speed-up':>9s}")
     for name in ("tiny", "base"):
         cfg = apply_overrides(preset(name), ["encoder.image_size=224"]).encoder

@@ -15,33 +15,15 @@ Run: ``python benches/python/bench_imagine.py [--preset tiny] [--steps 50 35 20]
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import time
 from collections.abc import Callable
 
 import torch
+from machine import describe
 
 from lifd.config import preset
 from lifd.imagine.model import Imagine, ImagineContext
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    gpu = torch.cuda.get_device_name() if torch.cuda.is_available() else "no GPU"
-    load = ""
-    if hasattr(os, "getloadavg"):
-        load = ", load avg {:.1f}/{:.1f}/{:.1f}".format(*os.getloadavg())
-    return (
-        f"{cpu}, {os.cpu_count()} cores{load}, {gpu}, torch {torch.__version__}, "
-        f"{torch.get_num_threads()} intra-op threads"
-    )
 
 
 def timed(fn: Callable[[], torch.Tensor], cuda: bool) -> float:
@@ -80,7 +62,7 @@ def main() -> None:
     shape = (args.batch, cfg.teacher.num_queries, cfg.d)
     noise = torch.randn(shape, generator=g, device=args.device)
 
-    print(f"machine: {machine()}")
+    print(f"machine: {describe()}")
     print(
         f"preset {cfg.name}: B={args.batch} N={cfg.num_tokens} M={cfg.teacher.num_queries} "
         f"d={cfg.d} DiT {cfg.imagine.dit_depth}x{cfg.imagine.dit_heads} heads, "

@@ -12,12 +12,11 @@ Each case reports ms per step for both, the throughput ratio and the largest dif
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import time
 from collections.abc import Iterator
 
 import numpy as np
+from machine import describe
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
@@ -65,19 +64,6 @@ def best_of(repeat: int, fn: object, *args: object) -> tuple[float, object]:
     return best, out
 
 
-def machine() -> str:
-    cpu = platform.processor() or "unknown cpu"
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} logical cores, {platform.system()} {platform.machine()}"
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=300, help="H, steps per episode")
@@ -86,7 +72,7 @@ def main() -> None:
         "--stream", type=int, default=0, help="also stream this many M=256 episodes (0: skip)"
     )
     args = parser.parse_args()
-    print(f"machine: {machine()}")
+    print(f"machine: {describe()}")
     print(f"numpy {np.__version__}, scipy via {linear_sum_assignment.__module__}\n")
     header = (
         f"{'case':<28}{'baseline ms/step':>17}{'lifd ms/step':>14}{'ratio':>8}"

@@ -17,8 +17,6 @@ Run: ``python benches/python/bench_train.py [--preset tiny] [--batch 8] [--windo
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import tempfile
 import time
 from collections.abc import Callable
@@ -26,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from machine import describe
 from torch import Tensor, nn
 
 from lifd.config import preset
@@ -40,23 +39,6 @@ from lifd.train.joint import JointBatches, JointObjective, JointParts
 from lifd.train.parts import fresh_imagine, frozen_encoder, frozen_teacher, prepare_caches
 from lifd.train.policy import PolicyObjective, fresh_policy
 from lifd.train.windows import TrainData, WindowBatch
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    load = ""
-    if hasattr(os, "getloadavg"):
-        load = ", load avg {:.1f}/{:.1f}/{:.1f}".format(*os.getloadavg())
-    gpu = torch.cuda.get_device_name() if torch.cuda.is_available() else "no GPU"
-    return (
-        f"{cpu}, {os.cpu_count()} cores{load}, {gpu}, torch {torch.__version__}, "
-        f"{torch.get_num_threads()} intra-op threads"
-    )
 
 
 def steps_per_s(
@@ -143,7 +125,7 @@ def main() -> None:
     cfg = preset(args.preset)
     views, size = cfg.teacher.num_views, cfg.encoder.image_size
     b, t = args.batch, args.window
-    print(f"machine: {machine()}")
+    print(f"machine: {describe()}")
     print(
         f"preset {args.preset}: {size} px, N = {cfg.num_tokens}, d = {cfg.d}, M = "
         f"{cfg.teacher.num_queries}, V = {views}; B = {b} windows of T = {t} steps; "

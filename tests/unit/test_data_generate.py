@@ -356,7 +356,7 @@ def test_a_store_records_its_action_noise_and_refuses_another(tmp_path):
 
 
 @pytest.mark.slow  # the UR5e physics alone takes seconds per episode
-def test_a_real_ur5e_demo(tmp_path):
+def test_a_real_ur5e_demo(tmp_path, no_gl):
     pytest.importorskip("mujoco")
     from lifd.errors import GLUnavailableError
 
@@ -366,7 +366,7 @@ def test_a_real_ur5e_demo(tmp_path):
     try:
         summary = generate(cfg, tmp_path / "d", progress=False)
     except GLUnavailableError as exc:  # pragma: no cover (machines without EGL/OSMesa)
-        pytest.skip(str(exc))
+        no_gl(exc)
     assert summary.written == 1
     reader = DemoReader(tmp_path / "d")
     m = reader.meta(0)

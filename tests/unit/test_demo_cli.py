@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from lifd.cli import demo as demo_cmd
+from lifd.cli import demo_cmd
 from lifd.cli.main import build_parser, main
 from lifd.demo import SCALES, DemoSettings, _Phases
 from lifd.errors import ConfigError

@@ -62,12 +62,12 @@ def world():
 
 
 @pytest.fixture(scope="module")
-def renderer(world):
+def renderer(world, no_gl):
     model, _ = world
     try:
         r = rend.RGBDRenderer(model, 200, 200)
     except rend.GLUnavailableError as exc:
-        pytest.skip(f"no OpenGL context for MuJoCo: {exc}")
+        no_gl(exc)
     yield r
     r.close()
 
@@ -253,12 +253,12 @@ def test_segmentation_hides_sites_by_default(world, renderer):
     assert kinds <= {-1, int(mujoco.mjtObj.mjOBJ_GEOM)}
 
 
-def test_renderer_arguments_and_lifecycle(world):
+def test_renderer_arguments_and_lifecycle(world, no_gl):
     model, data = world
     try:
         r = rend.RGBDRenderer(model, 48, 32)
     except rend.GLUnavailableError as exc:
-        pytest.skip(f"no OpenGL context for MuJoCo: {exc}")
+        no_gl(exc)
     with r:
         with pytest.raises(InvalidInputError, match="exceeds the renderer's offscreen buffer"):
             r.render(data, "front", width=4096, height=4096)
@@ -276,7 +276,7 @@ def test_renderer_arguments_and_lifecycle(world):
         r.render(data, "front")
 
 
-def test_no_egl_traceback_when_left_open_at_exit():
+def test_no_egl_traceback_when_left_open_at_exit(no_gl):
     script = textwrap.dedent(
         f"""
         import mujoco
@@ -291,7 +291,7 @@ def test_no_egl_traceback_when_left_open_at_exit():
     )
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
     if "GLUnavailableError" in out.stderr:
-        pytest.skip("no OpenGL context for MuJoCo")
+        no_gl(out.stderr.strip().splitlines()[-1])
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "rendered"
     assert "Traceback" not in out.stderr, out.stderr
@@ -347,3 +347,12 @@ def test_mujoco_gl_set_after_mujoco_was_imported_is_honoured():
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "mujoco.egl"
+
+
+def test_missing_gl_fails_under_ci_and_skips_elsewhere(no_gl, monkeypatch):
+    monkeypatch.setenv("CI", "true")
+    with pytest.raises(pytest.fail.Exception, match="CI=true"):
+        no_gl("no EGL")
+    monkeypatch.delenv("CI")
+    with pytest.raises(pytest.skip.Exception, match="no EGL"):
+        no_gl("no EGL")

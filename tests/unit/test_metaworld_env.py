@@ -16,7 +16,7 @@ VIEW_RES = (128, 128)
 
 
 @pytest.fixture(scope="module")
-def env():
+def env(no_gl):
     from lifd.envs.metaworld import MetaWorldConfig, MetaWorldEnv
     from lifd.errors import GLUnavailableError
 
@@ -25,7 +25,7 @@ def env():
         e.reset(seed=0)
     except GLUnavailableError as exc:  # pragma: no cover (machines without EGL/OSMesa)
         e.close()
-        pytest.skip(f"no OpenGL context for MuJoCo: {exc}")
+        no_gl(exc)
     yield e
     e.close()
 

@@ -104,7 +104,7 @@ def test_config_and_action_errors():
 
 
 @needs_metaworld
-def test_suite_builds_observes_and_reports():
+def test_suite_builds_observes_and_reports(no_gl):
     from lifd.envs.metaworld import MetaWorldEnv, MetaWorldSuite
     from lifd.errors import GLUnavailableError
 
@@ -123,7 +123,7 @@ def test_suite_builds_observes_and_reports():
         try:
             obs, info = suite.reset(env, 5)
         except GLUnavailableError as exc:  # pragma: no cover (machines without EGL/OSMesa)
-            pytest.skip(f"no OpenGL context for MuJoCo: {exc}")
+            no_gl(exc)
         assert info["layout_seed"] == 5
         rgb, proprio = suite.observe(env, obs)
         assert rgb.shape == (48, 64, 3)

@@ -367,7 +367,7 @@ def test_gymnasium_env_checker_and_registration():
     made.close()
 
 
-def test_rgb_observation_and_views():
+def test_rgb_observation_and_views(no_gl):
     from lifd.errors import GLUnavailableError
 
     cfg = EnvConfig(rgb=True, scene=SceneConfig(image_size=(64, 48), view_size=(32, 32)))
@@ -375,7 +375,7 @@ def test_rgb_observation_and_views():
     try:
         obs, _ = env.reset(seed=0)
     except GLUnavailableError as exc:  # pragma: no cover (machines without EGL/OSMesa)
-        pytest.skip(str(exc))
+        no_gl(exc)
     assert obs["rgb"].shape == (48, 64, 3)
     assert obs["rgb"].dtype == np.uint8
     assert env.observation_space.contains(obs)

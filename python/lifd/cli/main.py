@@ -10,7 +10,7 @@ from lifd import __version__
 from lifd.cli import (
     config_cmd,
     data_cmd,
-    demo,
+    demo_cmd,
     deploy_cmd,
     diagnose_cmd,
     eval_cmd,
@@ -29,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"lifd {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    demo.register(sub)
+    demo_cmd.register(sub)
     config_cmd.register(sub)
     sci_cmd.register(sub)
     train_cmd.register(sub)
