@@ -7,6 +7,7 @@ drive the fault switches and read the statistics of a running simulator from ano
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from typing import Any, Protocol, TypeVar
 
@@ -39,6 +40,10 @@ class DashboardHost(Protocol):
 # --- dashboard ----------------------------------------------------------------------------------
 
 DASHBOARD_WELCOME = "Connected: Universal Robots Dashboard Server"
+MAX_LINE_BYTES = 4096
+"""The longest command line the dashboard reads; a longer one is refused and the link closed."""
+MAX_SILENCE_S = 600.0
+"""The longest ``sim silence``: long enough for any watchdog test, short of muting for good."""
 DASHBOARD_HELP = (
     "PolyscopeVersion, get serial number, get robot model, is in remote control, robotmode, "
     "safetymode, safetystatus, programState, running, get loaded program, load <program>, "
@@ -159,20 +164,42 @@ def _restart_safety(c: Controller) -> None:
 
 
 def _sim_command(server: DashboardHost, cmd: str) -> str:
-    """The ``sim ...`` extension: fault switches and statistics for tests and operators."""
+    """The ``sim ...`` extension: fault switches and statistics for tests and operators.
+
+    A bad argument or an action that did not run is answered ``Failed to execute: sim ...``
+    with the reason, as the real server answers a command it cannot carry out.
+    """
     word, _, arg = cmd.partition(" ")
+    arg = arg.strip()
+
+    def failed(why: str) -> str:
+        return f"Failed to execute: sim {cmd}: {why}"
+
+    action: Callable[[Controller], object]
     if word == "protective_stop":
-        server.call(Controller.protective_stop)
+        action = Controller.protective_stop
     elif word == "estop":
-        server.call(Controller.emergency_stop)
+        action = Controller.emergency_stop
     elif word == "release_estop":
-        server.call(Controller.release_emergency_stop)
+        action = Controller.release_emergency_stop
     elif word == "runtime_state":
-        server.call(lambda c: c.set_runtime_state(int(arg)))
+        states = ", ".join(f"{s.value} ({s.name})" for s in RuntimeState)
+        try:
+            state = RuntimeState(int(arg))
+        except ValueError:
+            return failed(f"the state must be one of {states}")
+        action = lambda c: c.set_runtime_state(state)  # noqa: E731 - one line per command
     elif word == "silence":
-        server.silence(float(arg))
+        try:
+            seconds = float(arg)
+        except ValueError:
+            seconds = math.nan
+        if not 0.0 <= seconds <= MAX_SILENCE_S:  # NaN fails too
+            return failed(f"the seconds must be a number in [0, {MAX_SILENCE_S:g}]")
+        server.silence(seconds)
+        return "ok"
     elif word == "reset":
-        server.call(lambda c: c.reset_arm())
+        action = Controller.reset_arm
     elif word == "timing":
         return json.dumps(server.controller.timing())
     elif word == "sessions":
@@ -181,4 +208,16 @@ def _sim_command(server: DashboardHost, cmd: str) -> str:
         return json.dumps(server.controller.messages[-20:])
     else:
         return f"could not understand: 'sim {cmd}'"
-    return "ok"
+    if word != "runtime_state" and arg:
+        return failed("this command takes no argument")
+    return "ok" if _ran(server, action) else failed("the controller did not carry it out")
+
+
+def _ran(server: DashboardHost, action: Callable[[Controller], object]) -> bool:
+    """Run ``action`` on the tick thread; True once it returned without raising."""
+
+    def run(c: Controller) -> bool:
+        action(c)
+        return True
+
+    return server.call(run) is True

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any, TypeVar
 
 from lifd.sim.controller import Controller, ControllerConfig
-from lifd.sim.dashboard import DASHBOARD_WELCOME, dashboard_reply
+from lifd.sim.dashboard import DASHBOARD_WELCOME, MAX_LINE_BYTES, dashboard_reply
 from lifd.sim.faults import FaultConfig
 from lifd.sim.programs import SCRIPT_IDLE_S, ScriptAssembler, program_for_script
 from lifd.sim.rtde import DelayLine, RtdeSession
@@ -326,28 +326,62 @@ class SimServer:
         self._spawn("lifd-sim-dashboard", self._dashboard_loop, conn)
 
     def _dashboard_loop(self, conn: socket.socket) -> None:
+        """Answer one command per line; a line over `MAX_LINE_BYTES` is refused and closes.
+
+        Each received block is searched for newlines once (from where the previous search
+        stopped), so a client trickling a long line costs linear time, and the buffer never
+        holds more than one line's bound.
+        """
         try:
             conn.sendall((DASHBOARD_WELCOME + "\n").encode())
-            buf = b""
+            buf = bytearray()
             while not self._stop.is_set():
                 data = conn.recv(4096)
                 if not data:
                     break
+                scanned = len(buf)
                 buf += data
-                while b"\n" in buf:
-                    raw, buf = buf.split(b"\n", 1)
+                start = 0
+                while (end := buf.find(b"\n", max(start, scanned))) >= 0:
+                    raw, start = bytes(buf[start:end]), end + 1
+                    if len(raw) > MAX_LINE_BYTES:
+                        self._refuse_line(conn)
+                        return
                     line = raw.decode("utf-8", "replace").strip()
                     if not line:
                         continue
-                    reply = dashboard_reply(self, line)
+                    try:
+                        reply = dashboard_reply(self, line)
+                    except Exception:  # one bad command must not end the connection
+                        log.exception("dashboard: command %r failed", line[:80])
+                        reply = f"Failed to execute: {line}"
                     if reply is None:
                         conn.sendall(b"Disconnected\n")
                         return
                     conn.sendall((reply + "\n").encode())
+                del buf[:start]
+                if len(buf) > MAX_LINE_BYTES:
+                    self._refuse_line(conn)
+                    return
         except OSError:
             pass
         finally:
             self._untrack(conn)
+
+    @staticmethod
+    def _refuse_line(conn: socket.socket) -> None:
+        """Answer an over-long line with an error, then close without a reset.
+
+        What the client still sends is read and dropped for a moment (a lingering close), so
+        the error line reaches it rather than being lost to a TCP reset.
+        """
+        conn.sendall(f"error: line longer than {MAX_LINE_BYTES} bytes; closing\n".encode())
+        conn.shutdown(socket.SHUT_WR)
+        conn.settimeout(0.2)
+        deadline = time.monotonic() + 1.0
+        with contextlib.suppress(OSError):
+            while time.monotonic() < deadline and conn.recv(65536):
+                pass
 
     def _serve_script(self, conn: socket.socket) -> None:
         self._track(conn)
