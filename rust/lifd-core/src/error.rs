@@ -52,6 +52,16 @@ pub enum Error {
         /// What was found.
         detail: String,
     },
+    /// A file of an episode store is damaged as a whole (its commit log, its schema, a missing
+    /// segment), as opposed to one episode's bytes: the message says what was found and how to
+    /// recover.
+    #[error("{path}: {detail}")]
+    Damaged {
+        /// The damaged file.
+        path: String,
+        /// What was found, and what to do about it.
+        detail: String,
+    },
     /// A call that does not fit the store's state (append outside an episode, a second writer).
     #[error("{0}")]
     State(String),

@@ -39,7 +39,7 @@ impl From<PyLifdError> for PyErr {
             }
             E::Infeasible => InfeasibleAssignmentError::new_err(msg),
             E::Io { .. } => StoreIOError::new_err(msg),
-            E::Corrupt { .. } => CorruptDataError::new_err(msg),
+            E::Corrupt { .. } | E::Damaged { .. } => CorruptDataError::new_err(msg),
             E::State(_) => StoreStateError::new_err(msg),
             E::SchemaMismatch(_) => SchemaMismatchError::new_err(msg),
         }

@@ -1,9 +1,11 @@
 //! The commit log: one framed, checksummed record per committed episode.
 //!
 //! Frame: `b"LFDR"`, payload length (`u32` LE), JSON payload, CRC-32 of the payload (`u32` LE).
-//! A record is committed once its last byte is on disk; a torn or corrupt tail (a writer killed
-//! mid-append) fails the frame checks and is treated as never written. Decoding is pure code
-//! over bytes, so it is tested without files.
+//! A record is committed once its last byte is on disk; a torn tail (a writer killed
+//! mid-append) fails the frame checks and is treated as never written. The same frame is also
+//! written into one segment right after the episode's bytes (the footer, see
+//! [`super::store`]), so that the segments alone delimit and describe their episodes. Decoding
+//! is pure code over bytes, so it is tested without files.
 
 use serde::{Deserialize, Serialize};
 
@@ -24,6 +26,16 @@ pub struct Chunks {
     pub crc32: Vec<u32>,
 }
 
+/// The checksums of an uncompressed field's extent, one per block of `steps` consecutive steps
+/// (the last block may be shorter): every read checks the blocks it touches.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Blocks {
+    /// Steps per block, at least 1.
+    pub steps: u64,
+    /// CRC-32 of each block's bytes, in step order.
+    pub crc32: Vec<u32>,
+}
+
 /// Where one field of one episode lives in its segment file.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Extent {
@@ -37,6 +49,10 @@ pub struct Extent {
     /// records of uncompressed fields keep the version-1 layout.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub chunks: Option<Chunks>,
+    /// Block checksums of an uncompressed field; absent in records written before they
+    /// existed (those extents are checked whole, once per handle, before their first read).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub blocks: Option<Blocks>,
 }
 
 /// One committed episode.
@@ -82,6 +98,47 @@ pub fn decode_all(bytes: &[u8]) -> (Vec<Record>, usize) {
         at += used;
     }
     (records, at)
+}
+
+/// Decodes every complete, intact record from the start of `bytes`, with the byte range of
+/// each frame; stops where [`decode_all`] stops.
+#[must_use]
+pub fn decode_frames(bytes: &[u8]) -> Vec<(Record, std::ops::Range<usize>)> {
+    let mut out = Vec::new();
+    let mut at = 0;
+    while let Some((record, used)) = decode_one(&bytes[at..]) {
+        out.push((record, at..at + used));
+        at += used;
+    }
+    out
+}
+
+/// Decodes the intact frame starting at `bytes[0]`, if there is one: the record and the
+/// frame's length.
+#[must_use]
+pub fn decode_at(bytes: &[u8]) -> Option<(Record, usize)> {
+    decode_one(bytes)
+}
+
+/// Every intact frame anywhere in `bytes` (found by its magic, then checked whole), with its
+/// byte range, in order; frames do not overlap. Used on segment tails and by repair.
+#[must_use]
+pub fn scan_frames(bytes: &[u8]) -> Vec<(Record, std::ops::Range<usize>)> {
+    let mut out = Vec::new();
+    let mut at = 0;
+    while at + HEADER + TRAILER <= bytes.len() {
+        let Some(next) = bytes[at..].windows(4).position(|w| w == MAGIC) else {
+            break;
+        };
+        let next = next + at;
+        if let Some((record, used)) = decode_one(&bytes[next..]) {
+            out.push((record, next..next + used));
+            at = next + used;
+        } else {
+            at = next + 1;
+        }
+    }
+    out
 }
 
 /// Whether `tail`, the bytes after the last intact record, is what an interrupted append leaves:
@@ -153,6 +210,7 @@ mod tests {
                     bytes: 12,
                     crc32: 7,
                     chunks: None,
+                    blocks: None,
                 },
                 Extent {
                     offset: 3 * episode,
@@ -162,6 +220,7 @@ mod tests {
                         sizes: vec![2, 3],
                         crc32: vec![4, 5],
                     }),
+                    blocks: None,
                 },
             ],
             meta: serde_json::json!({"task": "OM", "seed": episode}),
@@ -243,6 +302,24 @@ mod tests {
         assert_eq!(text, r#"{"offset":10,"bytes":12,"crc32":7}"#);
         let old: Extent = serde_json::from_str(&text).unwrap();
         assert_eq!(old.chunks, None);
+    }
+
+    #[test]
+    fn frames_are_found_anywhere_and_in_order() {
+        let mut bytes = b"junk LFDR junk".to_vec();
+        let a = bytes.len();
+        bytes.extend(enc(&record(3)));
+        let b = bytes.len();
+        bytes.extend(b"\0\0LF");
+        let c = bytes.len();
+        bytes.extend(enc(&record(4)));
+        let found = scan_frames(&bytes);
+        assert_eq!(found.len(), 2);
+        assert_eq!(found[0], (record(3), a..b));
+        assert_eq!(found[1].1, c..bytes.len());
+        let frames = decode_frames(&bytes[a..]);
+        assert_eq!(frames.len(), 1);
+        assert_eq!(frames[0].1, 0..b - a);
     }
 
     #[test]
