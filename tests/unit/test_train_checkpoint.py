@@ -70,3 +70,59 @@ def test_damaged_checkpoint_raises_checkpoint_error(tmp_path):
 def test_state_json_is_readable_by_hand(tmp_path):
     path = _save(tmp_path, 3, 0.5)
     assert json.loads((path / "state.json").read_text()) == {"step": 3, "loss": 0.5}
+
+
+class _NotAllowed:
+    """A class torch's weights-only unpickler refuses to build."""
+
+
+def test_unsafe_optim_file_is_refused_by_name(tmp_path):
+    path = _save(tmp_path, 3)
+    torch.save({"optimizer": _NotAllowed()}, path / "optim.pt")
+    with pytest.raises(CheckpointError) as info:
+        load_checkpoint(path)
+    message = str(info.value)
+    assert str(path / "optim.pt") in message
+    assert "unsafe" in message
+    assert "weights_only=False" not in message
+
+
+def test_garbage_parts_are_checkpoint_errors(tmp_path):
+    path = _save(tmp_path, 3)
+    (path / "optim.pt").write_bytes(b"not a torch file")
+    with pytest.raises(CheckpointError, match=r"optim\.pt"):
+        load_checkpoint(path)
+    path = _save(tmp_path, 4)
+    (path / "model.safetensors").write_bytes(b"garbage")
+    with pytest.raises(CheckpointError, match=r"model\.safetensors"):
+        load_checkpoint(path)
+    path = _save(tmp_path, 5)
+    (path / "state.json").write_text("[1, 2]")
+    with pytest.raises(CheckpointError, match=r"state\.json"):
+        load_checkpoint(path)
+
+
+@pytest.mark.parametrize("pointer", ["../elsewhere", "/tmp", "ckpt-00000001/../../x", ".", ""])
+def test_latest_pointing_outside_the_run_is_refused(tmp_path, pointer):
+    run = tmp_path / "run"
+    _save(run, 1)
+    outside = tmp_path / "elsewhere"
+    _save(outside, 1)  # a complete checkpoint folder of another run, should latest name it
+    (tmp_path / "x").mkdir()
+    (run / "latest").write_text(pointer)
+    with pytest.raises(CheckpointError, match="latest"):
+        latest_checkpoint(run)
+
+
+def test_resuming_into_another_module_is_a_checkpoint_error(tmp_path):
+    from lifd.train.checkpoint import restore_training, save_training
+
+    small = torch.nn.Linear(2, 3)
+    opt = torch.optim.SGD(small.parameters(), lr=0.1)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda _: 1.0)
+    save_training(tmp_path, 1, small, opt, sched, torch.get_rng_state(), {})
+    big = torch.nn.Linear(4, 3)
+    opt = torch.optim.SGD(big.parameters(), lr=0.1)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda _: 1.0)
+    with pytest.raises(CheckpointError, match="does not fit"):
+        restore_training(tmp_path, big, opt, sched)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -113,28 +114,59 @@ def save_checkpoint(
 
 
 def latest_checkpoint(run_dir: str | os.PathLike[str]) -> Path | None:
-    """The newest complete checkpoint folder of a run, or None if there is none."""
+    """The newest complete checkpoint folder of a run, or None if there is none.
+
+    Raises:
+        CheckpointError: ``latest`` names something other than a folder of the run itself
+            (a path with a separator, ``..``, an absolute path, nothing).
+    """
     run = Path(run_dir)
     pointer = run / _LATEST
     if not pointer.is_file():
         return None
-    path = run / pointer.read_text().strip()
+    try:
+        name = pointer.read_text(encoding="utf-8").strip()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"cannot read {str(pointer)!r}: {exc}") from exc
+    if not name or name in (".", "..") or "/" in name or os.sep in name or "\0" in name:
+        raise CheckpointError(
+            f"{str(pointer)!r} must name a checkpoint folder of the run (like 'ckpt-00000010'), "
+            f"not {name[:100]!r}; refused"
+        )
+    path = run / name
     return path if (path / "state.json").is_file() else None
 
 
 def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
     """Read a checkpoint folder written by :func:`save_checkpoint`.
 
+    ``optim.pt`` is read with ``weights_only=True``: a file holding anything but tensors and
+    plain containers is refused as unsafe, never unpickled.
+
     Raises:
-        CheckpointError: a missing or unreadable part.
+        CheckpointError: a missing, unreadable, malformed or unsafe part (the file named).
     """
     path = Path(path)
+    part = path / "state.json"
     try:
-        state = json.loads((path / "state.json").read_text())
-        model = load_file(path / "model.safetensors")
-        optim = torch.load(path / "optim.pt", map_location="cpu", weights_only=True)
+        state = json.loads(part.read_text(encoding="utf-8"))
+        if not isinstance(state, dict) or not isinstance(state.get("step"), int):
+            raise ValueError("not a JSON object with an integer 'step'")
+        part = path / "model.safetensors"
+        model = load_file(part)
+        part = path / "optim.pt"
+        optim = torch.load(part, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        if "weights only load failed" in str(exc).lower():
+            raise CheckpointError(
+                f"checkpoint file {str(part)!r} was refused as unsafe: it holds objects other "
+                "than tensors and plain containers, and lifd never unpickles those"
+            ) from None
+        raise CheckpointError(f"checkpoint file {str(part)!r} is not a torch file") from None
     except (OSError, ValueError, RuntimeError, KeyError, SafetensorError) as exc:
-        raise CheckpointError(f"cannot read checkpoint {str(path)!r}: {exc}") from exc
+        raise CheckpointError(f"cannot read checkpoint file {str(part)!r}: {exc}") from exc
+    if not isinstance(optim, dict):
+        raise CheckpointError(f"checkpoint file {str(path / 'optim.pt')!r} holds no mapping")
     return Checkpoint(path=path, step=int(state["step"]), model=model, optim=optim, state=state)
 
 
@@ -178,13 +210,23 @@ def restore_training(
         optimiser and scheduler hold the checkpoint's state.
 
     Raises:
-        CheckpointError: the checkpoint cannot be read.
+        CheckpointError: the checkpoint cannot be read, is unsafe, or does not fit the module,
+            optimiser or scheduler.
     """
     path = latest_checkpoint(run_dir)
     if path is None:
         return None
     ckpt = load_checkpoint(path)
-    module.load_state_dict(ckpt.model, strict=True)
-    optim.load_state_dict(ckpt.optim["optimizer"])
-    sched.load_state_dict(ckpt.optim["scheduler"])
-    return ckpt.step, ckpt.optim["rng"], ckpt.state
+    try:
+        module.load_state_dict(ckpt.model, strict=True)
+        optim.load_state_dict(ckpt.optim["optimizer"])
+        sched.load_state_dict(ckpt.optim["scheduler"])
+        rng = ckpt.optim["rng"]
+    except (KeyError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} does not fit this run (another config or stage?): "
+            f"{str(exc)[:300]}; start over with --fresh or another --out"
+        ) from exc
+    if not isinstance(rng, Tensor):
+        raise CheckpointError(f"checkpoint {str(path)!r}: its RNG state is not a tensor")
+    return ckpt.step, rng, ckpt.state
