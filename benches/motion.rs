@@ -1,6 +1,6 @@
-//! Motion quality on the synthetic 10 Hz chunked policy stream (ANCHOR_DP §2.3), side by side:
-//! Diffusion Policy's pose-trajectory interpolator sampled at 125 Hz (what its controller sends
-//! with `servoL`) against our jerk-limited `Streamer` following the same waypoints. Both are
+//! Motion quality on the synthetic 10 Hz chunked policy stream (`docs/dp-baseline.md` §2.3), side
+//! by side: Diffusion Policy's pose-trajectory interpolator sampled at 125 Hz (what its controller
+//! sends with `servoL`) against our jerk-limited `Streamer` following the same waypoints. Both are
 //! measured on the commanded stream by finite differences, as flange position (m/s², m/s³, mm)
 //! and as joints (rad/s², rad/s³, mrad). Deterministic: no timing is involved, so the machine
 //! does not matter. Run with `cargo bench -p lifd-benches --bench motion`.

@@ -4,7 +4,7 @@ Starts ``lifd sim-robot`` (UR5e, e-Series controller at 500 Hz, ``--timing-json`
 subprocess, loads the machine (a busy process on the other core, and in the client process a
 Python thread spinning with the GIL), and runs in turn, ``--seconds`` each (default 60):
 
-- ``dp125``, the baseline: a Diffusion Policy-style Python loop (ANCHOR_DP §1) driving
+- ``dp125``, the baseline: a Diffusion Policy-style Python loop (docs/dp-baseline.md §1) driving
   ur_rtde's ``RTDEControlInterface.servoL`` at 125 Hz (``initPeriod`` / ``waitPeriod``,
   lookahead 0.1 s, gain 300), sampling a piecewise-linear pose plan with DP's
   ``schedule_waypoint`` rules each cycle, reading DP's eight state getters and writing them to
@@ -158,8 +158,8 @@ class PolicyStream:
 
 class DpPlan:
     """DP's pose plan: piecewise-linear waypoints held at the ends, ``schedule_waypoint``
-    rules and speed caps of ANCHOR_DP §1 (the rotation vector is interpolated linearly, exact
-    for the constant orientation of this stream).
+    rules and speed caps of docs/dp-baseline.md §1 (the rotation vector is interpolated linearly,
+    exact for the constant orientation of this stream).
 
     Args:
         t: monotonic time [s] of the start pose.

@@ -19,7 +19,7 @@ Our readings, where the brief and the paper leave room:
 
 - The encoder is built encode-only (no geometry heads: they serve stage 1 alone, which has its
   own run folder) and is frozen at construction: every stage after stage 1 keeps E frozen
-  (DESIGN.md §1), so :meth:`LifdModel.lst` runs without gradient. Load stage-1 weights with
+  (docs/design.md §1), so :meth:`LifdModel.lst` runs without gradient. Load stage-1 weights with
   :meth:`LifdModel.load_encoder`.
 - Freezing (:meth:`LifdModel.freeze_for`) switches ``requires_grad``; a part left without any
   trainable parameter also stays in eval mode whatever :meth:`LifdModel.train` is asked, so a
@@ -264,7 +264,7 @@ class LifdModel(nn.Module):
     # ------------------------------------------------------------------------------------------
 
     def stage_parameters(self, stage: Stage) -> list[nn.Parameter]:
-        """The parameters a training stage optimises (DESIGN.md §1).
+        """The parameters a training stage optimises (docs/design.md §1).
 
         - ``"teacher"`` (Staged, stage 2): the online aggregator and the predictor ``h_phi``
           (the EMA target follows by :meth:`Teacher.update_target`, never by gradient).

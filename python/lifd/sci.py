@@ -1,4 +1,4 @@
-"""The Scene Contradiction Index (paper eq. 19, DESIGN.md §4), computed by the Rust core.
+"""The Scene Contradiction Index (paper eq. 19, docs/design.md §4), computed by the Rust core.
 
 ``c_t = (1/M) Σ_m cos(ŝ_{t,Π_t(m)}, s*_{t,m})`` with ``Π_t`` the Hungarian assignment of teacher
 tokens to generated tokens that minimises total cosine distance, and

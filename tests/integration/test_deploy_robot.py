@@ -5,7 +5,8 @@ a subprocess too (the command a user types) or in-process where a test needs its
 Checks: the arm moves and the task is judged from the simulator's camera endpoint, every
 episode lands in the store with its timing, and bad input (a policy's NaN, an unreachable
 robot, a wrong checkpoint) gives a clear error, a still arm and no lost episode. The slow test
-is issue 8's check at small scale: the same episodes through `lifd deploy` and `lifd eval`.
+is the deployment's acceptance check at small scale: the same episodes through `lifd deploy`
+and `lifd eval`.
 """
 
 from __future__ import annotations
@@ -233,7 +234,7 @@ def test_unreachable_robot_and_wrong_checkpoint_lose_nothing(sim, expert_run, tm
 
 @pytest.mark.slow
 def test_deploy_and_eval_agree_within_their_standard_errors(sim, tmp_path):
-    """Issue 8's check at small scale, with the scripted expert (no trained policy needed).
+    """Deployment agrees with evaluation, with the scripted expert (no trained policy needed).
 
     Same task (OM), same 6 episodes (base seed 0, rollouts 0-5), once through the simulator,
     the Rust loop and RTDE, once through ``lifd eval``'s environment stepping.

@@ -1,6 +1,6 @@
 """Our Rust control loop against the simulated UR5e (subprocess on the fixed ports).
 
-Covers SPEC §11.5-6: the commanded stream never exceeds the velocity, acceleration and jerk
+Covers docs/rtde.md §11.5-6: the commanded stream never exceeds the velocity, acceleration and jerk
 limits (finite differences over the recorded ticks), waypoints arrive within one period of
 their time, and every fault behaves as specified (protective stop, program stopped, stream
 silence, the program's watchdog when the client dies, refused recipe fields, bad targets).

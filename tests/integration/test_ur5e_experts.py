@@ -1,7 +1,8 @@
 """Scripted UR5e experts succeed on every task family (slow: whole simulated episodes).
 
-`expert_success_table` is the measurement the project reports (issue 6 asks for at least 90 %
-over 50 seeds per family); the test below runs the same code over fewer seeds.
+`expert_success_table` is the measurement the project reports (the experts must succeed at
+least 90 % of the time over 50 seeds per family); the test below runs the same code over fewer
+seeds.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Each ablation switch of paper Table II changes exactly the path it names (DESIGN.md §3).
+"""Each ablation switch of paper Table II changes exactly the path it names (docs/design.md §3).
 
 Two kinds of check:
 

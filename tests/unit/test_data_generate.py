@@ -373,7 +373,7 @@ def test_a_real_ur5e_demo(tmp_path, no_gl):
     ep = reader.store.episode(0)
     assert m.success
     assert ep["proprio"].shape == (m.steps, 13)
-    # The gripper opening is normalised to [0, 1] in proprio and action (DESIGN.md section 8).
+    # The gripper opening is normalised to [0, 1] in proprio and action (docs/design.md §8).
     for g in (ep["proprio"][:, 12], ep["action"][:, 6]):
         assert g.min() >= 0.0
         assert g.max() <= 1.0

@@ -117,7 +117,7 @@ def test_rig_front_camera_can_stand_closer_than_the_ring():
 
 def test_intrinsics_from_fovy_pixel_centre_convention():
     k = cams.intrinsics_from_fovy(45.0, 224, 224)
-    assert k[0, 0] == pytest.approx(270.4, abs=0.05)  # FEASIBILITY.md section 2
+    assert k[0, 0] == pytest.approx(270.4, abs=0.05)  # (H / 2) / tan(fovy / 2)
     assert k[0, 0] == k[1, 1]
     assert (k[0, 2], k[1, 2]) == (111.5, 111.5)
     k2 = cams.intrinsics_from_fovy(60.0, 320, 240)

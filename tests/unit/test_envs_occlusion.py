@@ -23,7 +23,7 @@ def _squares(mask):
 @pytest.mark.parametrize("num_squares", [1, 3])
 def test_covered_fraction_within_tolerance(size, num_squares):
     h, w = size
-    for fraction in np.arange(0.0, 0.61, 0.1):  # the sweep of DESIGN.md section 6
+    for fraction in np.arange(0.0, 0.61, 0.1):  # the sweep of docs/design.md §6
         for seed in range(3):
             mask = occ.square_mask(h, w, fraction, num_squares=num_squares, seed=seed)
             assert mask.shape == (h, w)

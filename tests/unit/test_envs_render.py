@@ -1,4 +1,4 @@
-"""Single-pass RGB-D rendering against the geometry it must reproduce (issue 6's acceptance).
+"""Single-pass RGB-D rendering against the geometry it must reproduce.
 
 A small MJCF written here: a table plane, a box, a static marker sphere carrying a site, a free
 box with sites, a mocap wall used as an occluder, the seven-view rig and a sensor-size camera.

@@ -1,4 +1,4 @@
-"""Imagine fusion: FiLM (DESIGN §2), alpha(u) and its ablations (eq. 4), the null condition."""
+"""Imagine fusion: FiLM (docs/design.md §2), alpha(u), its ablations (eq. 4), the null condition."""
 
 from __future__ import annotations
 

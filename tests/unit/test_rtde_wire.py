@@ -1,4 +1,4 @@
-"""The Python RTDE codec: SPEC §2 golden bytes, framing under any TCP split, recipes, variables."""
+"""The Python RTDE codec: docs/rtde.md §2 golden bytes, framing under any split, recipes, fields."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ def hx(s: str) -> bytes:
     return bytes.fromhex(s.replace(" ", ""))
 
 
-# --- golden bytes of SPEC §2 ------------------------------------------------------------------
+# --- golden bytes of docs/rtde.md §2 --------------------------------------------------------
 
 
 def test_protocol_version_golden():

@@ -19,7 +19,7 @@ def _random_q(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 def test_dh_reference_pinned_poses():
-    # Worked by hand from DESIGN.md §7: at home the forearm is level along -x and the tool
+    # Worked by hand from docs/design.md §7: at home the forearm is level along -x and the tool
     # points down; at zero the arm lies stretched along -x.
     home = ur5e.dh_forward(ur5e.HOME_Q)
     np.testing.assert_allclose(home[:3, 3], [-0.4919, -0.1333, 0.4879], atol=1e-12)

@@ -326,7 +326,7 @@ def test_spaces_and_a_step():
     assert env.observation_space.contains(obs)
     assert obs["gripper"][0] > 0.95  # episodes start with the gripper open
     assert obs["instruction"] == "stack the green block on the red block"
-    # The gripper opening is normalised (DESIGN.md section 8): 0.04 m of the 0.085 m stroke.
+    # The gripper opening is normalised (docs/design.md §8): 0.04 m of the 0.085 m stroke.
     target = np.r_[obs["tcp_pose"], 0.04 / ur5e.GRIPPER_MAX_WIDTH].astype(np.float64)
     target[:3] += [0.03, 0.02, -0.05]
     for k in range(3):

@@ -95,7 +95,7 @@ def _vector(value: ArrayLike | float, n: int, name: str) -> tuple[float, ...]:
 class ControlLimits:
     """Limits of the commanded stream and the Cartesian workspace box.
 
-    Per-joint values may be scalars (all joints) or (6,) arrays. Defaults are DESIGN §7's
+    Per-joint values may be scalars (all joints) or (6,) arrays. Defaults are docs/design.md §7's
     UR5e values: positions +-2 pi rad, velocity pi rad/s, acceleration pi rad/s^2, and a jerk
     of 10 pi rad/s^3 (our choice); the box covers the UR5e's reach.
 

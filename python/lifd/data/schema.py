@@ -43,7 +43,7 @@ one window of T steps carries everything, and the view steps of an episode are
 2 mm below 4 m, finer than a pixel's footprint at these resolutions, and it halves the largest
 field.
 
-Conventions (DESIGN.md section 8): :mod:`lifd.envs.cameras` works with camera-from-world
+Conventions (docs/design.md §8): :mod:`lifd.envs.cameras` works with camera-from-world
 ``(3, 4)`` extrinsics internally; the writer stores their inverse, world-from-camera ``(4, 4)``
 (:func:`lifd.envs.cameras.world_from_camera`; :func:`lifd.envs.cameras.camera_from_world` turns
 it back). The Look encoder's continuous pixel coordinates add 0.5 to ``cx``, ``cy``

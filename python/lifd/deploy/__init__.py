@@ -1,6 +1,6 @@
 """``lifd deploy``: a trained policy (or a baseline) on the UR5e through the Rust control loop.
 
-Design (issue 8, "Deployment"): the policy runs in this process at its own rate (5-15 Hz);
+Design: the policy runs in this process at its own rate (5-15 Hz);
 the Rust loop (`lifd.control.robot.UR5eController`) turns its timestamped end-effector
 waypoints into a jerk-limited 125 Hz joint stream over RTDE. Pieces, one module each:
 

@@ -5,7 +5,7 @@ Conventions (one set, used by every world, the stored data and the Look encoder'
 - **Extrinsics** ``E`` are OpenCV **camera-from-world** ``[R | t]`` of shape ``(..., 3, 4)``: a
   world point ``X`` has camera coordinates ``x = R X + t`` with x right, y down, z forward (the
   Look encoder's convention, :mod:`lifd.look.geometry`). :func:`world_from_camera` gives the
-  inverse as a 4x4 (the "world-from-camera 4x4" of DESIGN.md section 8).
+  inverse as a 4x4 (the "world-from-camera 4x4" of docs/design.md §8).
   MuJoCo's camera frame is x right, y *up*, looking along *-z*; ``data.cam_xmat`` holds its axes
   as columns in world coordinates, so ``R^T = cam_xmat @ diag(1, -1, -1)`` and
   ``t = -R cam_xpos``.
@@ -13,7 +13,7 @@ Conventions (one set, used by every world, the stored data and the Look encoder'
   coordinates**: pixel ``(row i, column j)`` of a rendered image (row 0 at the top) has its centre
   at ``(u, v) = (j, i)``. For a MuJoCo ``fovy`` camera rendered at ``W x H``:
   ``fy = fx = (H / 2) / tan(fovy / 2)``, ``cx = (W - 1) / 2``, ``cy = (H - 1) / 2``
-  (FEASIBILITY.md section 2 measured this against ray casts: ``cx = W / 2`` is off by half a pixel).
+  (checked against ray casts of the renderer: ``cx = W / 2`` is off by half a pixel).
 - **Relation to the Look encoder** (:mod:`lifd.look.synthetic`, :mod:`lifd.look.geometry`): it
   uses *continuous* image coordinates where pixel ``(i, j)`` covers ``[j, j + 1) x [i, i + 1)``
   (centre ``(j + 0.5, i + 0.5)``) and a principal point ``(W / 2, H / 2)``. That is the same

@@ -1,6 +1,7 @@
 """Evaluation perturbations: square occluders, a fixed gray ROI mask, camera-extrinsic shifts.
 
-DESIGN.md section 6 and issue 6:
+The perturbations of the evaluation protocol (docs/design.md §6) and of the paper's physical
+study (the long-horizon family's camera shifts):
 
 - **Square occluders** (:func:`square_mask`, :func:`occlude_squares`): random axis-aligned squares
   covering a set fraction (0-60 %) of each image, filled with gray or uniform noise, reproducible
@@ -312,7 +313,7 @@ class RoiMask:
         box: ``(x0, y0, x1, y1)`` in relative image coordinates in ``[0, 1]`` (x to the right,
             y down); a pixel is covered when its centre lies in ``[x0, x1) x [y0, y1)``. The
             default, the central quarter of the image, is ours (the paper does not place it).
-        first_step: first masked step (DESIGN.md section 6: 12).
+        first_step: first masked step (docs/design.md §6: 12).
         last_step: last masked step, inclusive (24).
     """
 
@@ -435,7 +436,7 @@ def sample_camera_shift(
     translation_m: Sequence[float] = (0.02, 0.10),
     rotation_deg: Sequence[float] = (5.0, 20.0),
 ) -> CameraShift:
-    """Draw a camera-extrinsic shift (issue 6's long-horizon family: 2-10 cm, 5-20 degrees).
+    """Draw a camera-extrinsic shift (the long-horizon family: 2-10 cm, 5-20 degrees).
 
     The translation's direction is uniform on the sphere and its length uniform in
     ``translation_m``; the rotation's axis is uniform on the sphere (camera frame) and its angle

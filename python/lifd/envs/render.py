@@ -1,12 +1,12 @@
 """Single-pass MuJoCo RGB-D rendering, segmentation, multi-view frames and point tracks.
 
 :class:`RGBDRenderer` renders a camera with one ``mjr_render`` and reads colour and depth with
-one ``mjr_readPixels``. It switches off what costs time or corrupts depth (FEASIBILITY.md
-section 2-3): multisampling (``model.vis.quality.offsamples = 0``: with MSAA the single-pass depth
-read-back is wrong by ~2 mm and rendering is 2.3x slower), shadows, reflections and the skybox,
-and it tessellates primitives coarser than MuJoCo's defaults (`PRIMITIVE_SLICES`; the software
-rasteriser lights every vertex on the CPU). Depth comes back as metric distance along the
-optical axis, linearised in float64 from the OpenGL depth buffer with
+one ``mjr_readPixels``. It switches off what costs time or corrupts depth (we checked
+both against ray casts and timings): multisampling (``model.vis.quality.offsamples = 0``: with MSAA
+the single-pass depth read-back is wrong by ~2 mm and rendering is 2.3x slower), shadows,
+reflections and the skybox, and it tessellates primitives coarser than MuJoCo's defaults
+(`PRIMITIVE_SLICES`; the software rasteriser lights every vertex on the CPU). Depth comes back as
+metric distance along the optical axis, linearised in float64 from the OpenGL depth buffer with
 ``znear = model.vis.map.znear * model.stat.extent`` and
 ``zfar = model.vis.map.zfar * model.stat.extent``; pixels at the far plane (nothing drawn) are
 invalid (``valid`` False, depth 0). Cameras and conventions are those of

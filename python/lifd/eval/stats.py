@@ -1,6 +1,6 @@
 """Success (or any per-rollout score) as mean ± standard error, per task and per suite.
 
-DESIGN.md section 6 and paper appendix B: results are mean ± SE over S seeds x N rollouts per
+docs/design.md §6 and paper appendix B: results are mean ± SE over S seeds x N rollouts per
 task, and a suite's average is the mean of its task means. Our readings, where the paper leaves
 room:
 

@@ -4,7 +4,7 @@ Shapes: B scenes, M scene tokens (the GST ``Ŝ_t``), d token width, K = K_s slot
 
 The slots ``Z_t`` (B, K, d) are read out of ``Ŝ_t`` (B, M, d); the policy sees ``vec(Z_t)``,
 (B, K·d). :func:`make_readout` picks :class:`SlotAttention` or, for the ``no_slots`` ablation
-(paper Table II, DESIGN.md §3), :class:`GlobalReadout`, which gives a vector of the same size.
+(paper Table II, docs/design.md §3), :class:`GlobalReadout`, which gives a vector of the same size.
 
 Our readings, where the paper leaves room:
 

@@ -24,7 +24,7 @@ Our readings, where the paper leaves room:
 - Keys and values of eq. 5 are projections of C_t(u) itself, with no per-block norm, so every
   block projects the same tensor; that is what lets the sampler stack all blocks' projections.
 
-Exact K/V blending (DESIGN.md §2), the algebra
+Exact K/V blending (docs/design.md §2), the algebra
 -----------------------------------------------
 Write ``P_x = W_x A_x`` for the FiLM input projections (``A_vis = T_t``, ``A_mem = m_bar_t``;
 they do not depend on u) and ``FiLM_x(u) = (1 + gamma_x(u)) * P_x + b_x(u)`` with the d-vectors
@@ -41,18 +41,18 @@ and block l's keys (values alike, with W_V, beta_V) are::
 
 What is exact and what it buys:
 
-1. DESIGN's ``W_K C(u) = alpha W_K F_vis + (1 - alpha) W_K F_mem`` holds at every u (linearity;
-   the bias folds because ``alpha + (1 - alpha) = 1``). But F_x depends on u through
-   ``gamma_x(u)`` and ``b_x(u)``, so ``W_K F_x`` cannot be computed once per observation:
-   ``W_K F_x(u) = W_K P_x + W_K (gamma_x(u) * P_x) + W_K b_x(u)``. The first term is per
-   observation and the third per step (one d-vector), but the middle one,
+1. The identity ``W_K C(u) = alpha W_K F_vis + (1 - alpha) W_K F_mem`` (docs/design.md §2)
+   holds at every u (linearity; the bias folds because ``alpha + (1 - alpha) = 1``). But F_x depends
+   on u through ``gamma_x(u)`` and ``b_x(u)``, so ``W_K F_x`` cannot be computed once per
+   observation: ``W_K F_x(u) = W_K P_x + W_K (gamma_x(u) * P_x) + W_K b_x(u)``. The first term is
+   per observation and the third per step (one d-vector), but the middle one,
    ``W_K diag(gamma_x(u)) P_x``, is a full (N x d)(d x d) product at every step:
    ``W_K diag(gamma)`` is a multiple of ``W_K`` only when gamma is the same on every channel, and
    expanding it over any basis of gamma costs at least the product itself. Blending per-stream
    projections would therefore cost two products per step where projecting C(u) costs one, so
    we do not do it. (Were the FiLM scales u-independent, ``K_l(u) = alpha(u) K_vis +
    (1 - alpha(u)) K_mem + k_0(u)`` with both K_x per observation would be exact and cheaper;
-   DESIGN's sentence holds in that case only.)
+   the once-per-observation reading holds in that case only.)
 2. What *is* precomputed, all exact up to floating-point summation order:
    ``P_vis`` and ``P_mem`` once per observation; for the Euler grid ``u_j = j / J``, the time
    features, every AdaLN parameter, ``a_vis(u_j)``, ``a_mem(u_j)`` and the token-independent

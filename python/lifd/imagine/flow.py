@@ -13,8 +13,8 @@ Our readings:
 
 - The loss is the mean squared error over every element (eq. 6's squared Frobenius norm divided
   by M d, averaged over the batch): the same minimiser, a scale that does not grow with M and d.
-- ``u`` is drawn per sample, uniform on [0, 1] (DESIGN) or logit-normal, ``sigmoid(n)`` with
-  ``n ~ N(0, 1)`` (``imagine.u_sampling``).
+- ``u`` is drawn per sample, uniform on [0, 1] (docs/design.md §2) or logit-normal, ``sigmoid(n)``
+  with ``n ~ N(0, 1)`` (``imagine.u_sampling``).
 - Euler integration uses the left end of each interval: J evaluations at ``0, 1/J, ...,
   (J-1)/J``, never at u = 1. The state is summed in float64 (the field runs in the model's
   dtype), so the integrator adds no drift of its own over J steps.

@@ -9,7 +9,7 @@ J Euler steps when the sampler tabulates them).
     C_t(u)    = alpha(u) FiLM_vis(T_t) + (1 - alpha(u)) FiLM_mem(m_bar_t)
     alpha(u)  = alpha_min + u (alpha_max - alpha_min)
 
-Our readings (DESIGN.md §2-3):
+Our readings (docs/design.md §2-3):
 
 - ``W_x`` is a bias-free linear map d -> d (the shift is ``b_x(u)``); ``gamma_x(u)`` and
   ``b_x(u)`` are d-vectors from one linear head on the shared flow-time features

@@ -7,11 +7,11 @@ Shapes: B batch, N LST tokens, d width. ``T_t`` is the current view's LST (B, N,
     m_t     = GRU(T_t, m_{t-1})          (B, N, d), one GRU cell shared by the N tokens
     m_bar_t = Attn(m_t, T_t, T_t)        (B, N, d), queries from memory, keys/values from T_t
 
-Our readings, where the paper leaves room (DESIGN.md §2):
+Our readings, where the paper leaves room (docs/design.md §2):
 
 - The memory has one state per LST token, ``m_t in R^{N x d}``: token i of the state is updated
-  from token i of ``T_t`` by one ``GRUCell(d, d)`` whose weights all tokens share (DESIGN's
-  table). The state starts at zero and is zeroed again on :meth:`TokenMemory.reset` (new
+  from token i of ``T_t`` by one ``GRUCell(d, d)`` whose weights all tokens share (docs/design.md
+  §2's table). The state starts at zero and is zeroed again on :meth:`TokenMemory.reset` (new
   episode, or the memory-zeroing diagnostic).
 - ``Attn(Q, K, V)`` is multi-head attention with learned query/key/value/output projections
   (``imagine.memory_heads`` heads). The memory is the *query* side, as eq. 3's argument order

@@ -17,7 +17,7 @@ Two samplers give the same result (up to float rounding) from the same noise:
 - :meth:`Imagine.sample_naive`, the benchmark's reference: eq. 4 and every block's keys/values
   recomputed at every step, conditional and unconditional fields in separate passes.
 
-Ablations (DESIGN.md §3) act here as follows: ``no_anchor`` / ``no_memory`` through alpha's
+Ablations (docs/design.md §3) act here as follows: ``no_anchor`` / ``no_memory`` through alpha's
 bounds (see :mod:`lifd.imagine.fusion`); ``no_cfg`` sets the default guidance weight to 0 and
 skips the unconditional pass (training keeps condition dropout); ``film_only`` replaces the flow
 by :class:`~lifd.imagine.flow.FilmReadout`: ``sample`` returns the readout (steps, guidance and

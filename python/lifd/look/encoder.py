@@ -5,9 +5,9 @@ Two faces:
 - ``encoder(images, query_points)`` runs the whole VGGT multi-frame (cameras, depth, point maps,
   tracks): the geometric adaptation of stage 1 (paper eq. 9-11).
 - ``encoder.encode(images)`` produces Local Sense Tokens, the E of every later stage: each image
-  runs **on its own** as a one-frame sequence (DESIGN.md §2: the teacher's inputs and the deployed
-  encoder's inputs come from the same function), its final-layer patch tokens (width 2C, frame
-  and global halves) are projected to ``lst_dim`` by a linear layer.
+  runs **on its own** as a one-frame sequence (docs/design.md §2: the teacher's inputs and the
+  deployed encoder's inputs come from the same function), its final-layer patch tokens (width 2C,
+  frame and global halves) are projected to ``lst_dim`` by a linear layer.
 
 After adaptation E is frozen (:meth:`LookEncoder.freeze`).
 """

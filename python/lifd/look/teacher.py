@@ -4,7 +4,7 @@ It is trained by symmetric self-distillation against an EMA target.
 
 Shapes: B scenes, V views (anchor first), N LST tokens per view, d token width, M queries.
 
-Our readings, where the paper leaves room (DESIGN.md §2):
+Our readings, where the paper leaves room (docs/design.md §2):
 
 - Aggregation blocks are exactly eq. 12: pre-norm cross-attention from the queries to the
   encoded views, then pre-norm self-attention among the queries, each with a residual; no

@@ -1,6 +1,6 @@
 """The stateful LIFD policy for rollouts and deployment: one RGB image in, one action out.
 
-Per call of :meth:`LifdPolicy.act` (paper §III, DESIGN.md §1, deploy time)::
+Per call of :meth:`LifdPolicy.act` (paper §III, docs/design.md §1, deploy time)::
 
     I_t (H, W, 3) uint8 --resize, /255--> (1, 3, S, S) --E--> T_t (1, N, d)
     m_t = GRU(T_t, m_{t-1});  m_bar_t = Attn(m_t, T_t, T_t)       (memory kept across calls)

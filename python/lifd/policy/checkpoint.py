@@ -3,8 +3,8 @@
 A checkpoint is a model folder written by `lifd.model.LifdModel.save` (weights, config,
 record). :func:`load_policy` wraps it in `lifd.policy.agent.LifdPolicy`; :class:`CheckpointTeacher`
 turns unmasked training views into ``S*_t`` with the same model's frozen encoder and EMA
-teacher (``S*_t = A_phi(E(view_1), ..., E(view_V))``, each view encoded on its own, DESIGN.md
-section 2). Models are loaded once per process and path.
+teacher (``S*_t = A_phi(E(view_1), ..., E(view_V))``, each view encoded on its own, docs/design.md
+§2). Models are loaded once per process and path.
 """
 
 from __future__ import annotations

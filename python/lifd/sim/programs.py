@@ -3,9 +3,9 @@
 A real controller interprets URScript; the simulator recognises a program by its first lines
 and runs a Python emulator of it, one step per controller tick:
 
-* ``# lifd_servo v1`` (first non-blank line) -> `LifdServo`, our servo program (SPEC §8);
+* ``# lifd_servo v1`` (first non-blank line) -> `LifdServo`, our servo program (docs/rtde.md §8);
 * ``def rtde_control():`` -> `UrRtdeControl`, the register handshake of ur_rtde's script
-  (SPEC §7A: enough for servoJ, servoL, servoStop, moveJ, stopScript);
+  (docs/rtde.md §7A: enough for servoJ, servoL, servoStop, moveJ, stopScript);
 * anything else -> `OneTick`: logged, ``runtime_state`` 2 for one tick, then 1.
 
 The lifd_servo protocol (register base ``b``, default 24)

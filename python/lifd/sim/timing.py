@@ -32,7 +32,7 @@ from typing import Any
 from lifd.errors import ConfigError
 
 SEQ_FIELD = "input_int_register_24"
-"""The input field holding our protocol's sequence number (SPEC §8, register base 24)."""
+"""The input field holding our protocol's sequence number (docs/rtde.md §8, register base 24)."""
 
 
 @dataclass

@@ -47,8 +47,8 @@ __all__ = [
 ]
 
 LanguageChoice = Literal["minilm", "hashed"]
-"""``minilm``: the packaged sentence encoder (DESIGN); ``hashed``: a deterministic stand-in for
-tests and machines without the package."""
+"""``minilm``: the packaged sentence encoder (docs/design.md §2); ``hashed``: a deterministic
+stand-in for tests and machines without the package."""
 
 
 def load_module(module: nn.Module, path: str | os.PathLike[str], what: str) -> None:

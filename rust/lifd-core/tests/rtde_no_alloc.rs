@@ -14,7 +14,7 @@ static ALLOCATOR: Counting = Counting;
 
 #[test]
 fn control_rtde_hot_path_does_not_allocate() {
-    // The lifd servo recipes of SPEC §8: state out, recipe C in.
+    // The lifd servo recipes of docs/rtde.md §8: state out, recipe C in.
     let output = Recipe::new(
         Direction::Output,
         Some(1),

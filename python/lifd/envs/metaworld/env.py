@@ -16,7 +16,7 @@ Observation (a dict):
   step's copy, and the goal: MT1's goal-observable layout), which the scripted experts read;
 - ``instruction``: the task's instruction text.
 
-Proprioception for learning is ``hand_pos`` + ``gripper`` (DESIGN.md section 8).
+Proprioception for learning is ``hand_pos`` + ``gripper`` (docs/design.md §8).
 
 Layouts: ``reset(seed=k)`` gives layout ``k`` (object and goal positions) every time, in any
 process; ``reset()`` without a seed draws the next layout seed from the env's generator (which

@@ -14,7 +14,7 @@ first, so the hand's ``behindGripper``/``gripperPOV`` move up by seven; use came
 Nothing under site-packages is changed: each task gets a subclass of its benchmark class
 (``isinstance`` checks in MetaWorld's ``set_task`` still pass).
 
-Seeded layouts (FEASIBILITY.md section 1): a v3 env ignores ``reset(seed=...)``. A layout
+Seeded layouts (found by trying it): a v3 env ignores ``reset(seed=...)``. A layout
 (the task's ``rand_vec``: object and goal positions) comes from the env's own generator when
 ``_freeze_rand_vec`` is off and ``seeded_rand_vec`` is on; :func:`new_sim` sets both, and
 :func:`reset_layout` reseeds that generator, so layout ``seed`` is a pure function of the seed

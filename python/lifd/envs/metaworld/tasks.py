@@ -77,7 +77,7 @@ INSTRUCTIONS: dict[str, str] = {
     "window-open-v3": "Slide the window open.",
     "window-close-v3": "Slide the window closed.",
 }
-"""One English instruction per task (ours; DESIGN.md section 8), stored with every episode."""
+"""One English instruction per task (ours; docs/design.md §8), stored with every episode."""
 
 TASKS: tuple[str, ...] = tuple(INSTRUCTIONS)
 """The 50 v3 task names, in the package's own order (``metaworld.env_dict.ALL_V3_ENVIRONMENTS``)."""

@@ -2,7 +2,7 @@
 
 `model` builds the arm, a parallel-jaw gripper, a table, a floor and a light with
 `mujoco.MjSpec` (no meshes, no downloaded model), so that the MuJoCo kinematic chain *is* the
-standard-DH chain of DESIGN.md §7. The same arm is the robot behind the tabletop task families
+standard-DH chain of docs/design.md §7. The same arm is the robot behind the tabletop task families
 and the simulated UR5e that speaks RTDE (`lifd sim-robot`).
 
 Typical use::

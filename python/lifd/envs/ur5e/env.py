@@ -3,7 +3,7 @@
 Action (``(7,)`` float32): ``[x, y, z, rx, ry, rz, w]``, the TCP pose target in the arm base
 frame as RTDE reports it (metres and a rotation vector; the TCP is the pinch point between the
 jaws) plus the gripper opening ``w`` normalised to [0, 1] (0 shut, 1 fully open: a jaw width of
-``w * GRIPPER_MAX_WIDTH`` = ``w * 0.085`` m), the form of DESIGN.md section 8 that the control
+``w * GRIPPER_MAX_WIDTH`` = ``w * 0.085`` m), the form of docs/design.md §8 that the control
 loop sends the real arm. Each step solves the pose for joint angles (`lifd.envs.ur5e.ik.DLSIK`,
 warm-started from the previous target, so the arm keeps its branch), limits the change of every
 joint to ``max_joint_speed / control_hz``, and tracks a straight joint-space ramp to it over the

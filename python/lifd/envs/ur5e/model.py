@@ -20,16 +20,16 @@ the body origin along the local z axis is exactly ``Rz(q)``. Hence:
   ``pos, quat = F_{k-1}`` (identity for k = 1) and one hinge at its origin about ``(0, 0, 1)``;
 * the ``flange`` site on body 6 sits at ``F_6``, so its world pose is ``X_base * T_0^6(q)``.
 
-Body ``k``'s frame is DH frame ``k-1`` turned by ``q_k``; DH frame ``k``, in which DESIGN.md
-gives link ``k``'s centre of mass ``c_k``, is ``body_k * F_k``. The link inertial therefore has
+Body ``k``'s frame is DH frame ``k-1`` turned by ``q_k``; DH frame ``k``, in which docs/design.md
+§7 gives link ``k``'s centre of mass ``c_k``, is ``body_k * F_k``. The link inertial therefore has
 ``ipos = (a_k, 0, d_k) + Rx(alpha_k) c_k`` and ``iquat = quat(Rx(alpha_k))``: the principal axes
 are those of DH frame ``k``. No matrix-to-quaternion conversion is involved, so the compiled chain
 reproduces `dh_forward` to rounding error (about 1e-16 m).
 
 Inertias
 --------
-DESIGN.md gives masses and centres of mass only. Each link's rotational inertia is that of a solid
-cylinder of the link's mass, radius ``r`` and length ``L`` (``I_axis = m r^2 / 2``,
+docs/design.md §7 gives masses and centres of mass only. Each link's rotational inertia is that of a
+solid cylinder of the link's mass, radius ``r`` and length ``L`` (``I_axis = m r^2 / 2``,
 ``I_perp = m (3 r^2 + L^2) / 12``) with its axis along the DH-frame axis the link extends along
 (`LINK_INERTIA_CYLINDERS`): the real links are thin-walled tubes plus motor housings, so a solid
 cylinder of the housing radius is a plain, positive-definite, triangle-inequality-safe guess of
@@ -38,10 +38,10 @@ the right magnitude.
 Joints, actuators, numbers
 --------------------------
 * Position limits (`JOINT_LIMITS`): ±2π on every joint, as UR's UR5e data sheet lists (±360°)
-  and DESIGN.md §7 takes from UR's ROS description, except the elbow at ±π: UR's ROS 2
+  and docs/design.md §7 takes from UR's ROS description, except the elbow at ±π: UR's ROS 2
   description (config/ur5e/joint_limits.yaml) halves the elbow's range because the physical arm
   cannot turn it past about ±π (the shoulder-lift housing is in the way), so ±π is the range the
-  real arm can use. Velocity π rad/s and torque 150/150/150/28/28/28 N·m (DESIGN.md §7) are
+  real arm can use. Velocity π rad/s and torque 150/150/150/28/28/28 N·m (docs/design.md §7) are
   exported for controllers; torque is also the actuators' ``ctrlrange``. Limits are stiff
   (solref 0.004 s): full torque overshoots them by under 0.03 rad on impact.
 * Damping (`JOINT_DAMPING`) 2.0 N·m·s/rad on the three big joints, 0.5 on the wrists; armature
@@ -84,7 +84,7 @@ def _frozen(values: Sequence[float]) -> FloatArray:
     return out
 
 
-# --- UR5e facts (DESIGN.md §7) ----------------------------------------------------------------
+# --- UR5e facts (docs/design.md §7) -------------------------------------------------------
 
 DH_A: tuple[float, ...] = (0.0, -0.425, -0.3922, 0.0, 0.0, 0.0)
 """Link lengths ``a_i`` [m], standard DH."""

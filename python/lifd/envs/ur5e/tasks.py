@@ -1,4 +1,4 @@
-"""The four UR5e tabletop task families of the paper's physical study (appendix B, issue 6).
+"""The four UR5e tabletop task families of the paper's physical study (appendix B).
 
 ========  ============================  ==================================================
 family    task                          variations (drawn from the reset seed)

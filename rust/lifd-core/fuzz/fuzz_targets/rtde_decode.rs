@@ -11,8 +11,8 @@ use lifd_core::control::recipe::{split_names, Direction, FieldType, Recipe, Type
 
 const VERSIONS: [ProtocolVersion; 2] = [ProtocolVersion::V1, ProtocolVersion::V2];
 
-/// Recipes a data package is tried against: SPEC §2's golden output recipe, one field of every
-/// type, and SPEC §8's servo input recipe C.
+/// Recipes a data package is tried against: `docs/rtde.md` §2's golden output recipe, one field of
+/// every type, and `docs/rtde.md` §8's servo input recipe C.
 fn recipes() -> Vec<Recipe> {
     let golden = Recipe::new(
         Direction::Output,

@@ -1,11 +1,11 @@
 //! The baseline of the motion-quality benchmark: Diffusion Policy's Cartesian pose-trajectory
-//! interpolator ([`PoseInterpolator`], ANCHOR_DP §1), the synthetic 10 Hz chunked policy stream
-//! it is fed with ([`ChunkedStream`], ANCHOR_DP §2.3) and the comparison of both 125 Hz
-//! consumers, DP's interpolator and our [`Streamer`](crate::control::trajectory::Streamer)
-//! ([`compare`], [`MotionComparison`]).
+//! interpolator ([`PoseInterpolator`], `docs/dp-baseline.md` §1), the synthetic 10 Hz chunked
+//! policy stream it is fed with ([`ChunkedStream`], `docs/dp-baseline.md` §2.3) and the comparison
+//! of both 125 Hz consumers, DP's interpolator and our
+//! [`Streamer`](crate::control::trajectory::Streamer) ([`compare`], [`MotionComparison`]).
 //!
-//! Written here from the description in ANCHOR_DP, not from Diffusion Policy's code. The
-//! interpolator is the piecewise-linear position / spherical-linear orientation plan through
+//! Written here from the description in `docs/dp-baseline.md`, not from Diffusion Policy's code.
+//! The interpolator is the piecewise-linear position / spherical-linear orientation plan through
 //! timed Cartesian waypoints that DP's controller samples once per cycle and sends with
 //! `servoL`; its two edits are [`PoseInterpolator::drive_to_waypoint`] (DP's `SERVOL` command)
 //! and [`PoseInterpolator::schedule_waypoint`] (DP's `SCHEDULE_WAYPOINT`). Segment speed is
@@ -16,7 +16,7 @@
 
 #![allow(
     clippy::doc_markdown,
-    reason = "document and project names (ANCHOR_DP, Diffusion Policy) are not code"
+    reason = "document and project names in prose (the docs, Diffusion Policy) are not code"
 )]
 
 mod compare;

@@ -2,7 +2,7 @@
 //! inverse kinematics with all (up to eight) solutions, the solution nearest the current joints,
 //! and RTDE's Cartesian pose (position + rotation vector).
 //!
-//! Conventions (DESIGN.md §7): standard Denavit–Hartenberg, each link
+//! Conventions (`docs/design.md` §7): standard Denavit–Hartenberg, each link
 //! `T_i = Rz(q_i) · Tz(d_i) · Tx(a_i) · Rx(alpha_i)`, with UR's table
 //! `a = [0, a2, a3, 0, 0, 0]`, `d = [d1, 0, 0, d4, d5, d6]`,
 //! `alpha = [pi/2, 0, 0, pi/2, -pi/2, 0]`. Every UR arm shares this structure, so
@@ -29,7 +29,7 @@
 
 #![allow(
     clippy::doc_markdown,
-    reason = "robot and document names (UR5e, DESIGN.md) are not code"
+    reason = "robot and document names in prose (UR5e, the docs) are not code"
 )]
 
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
@@ -42,7 +42,8 @@ mod pose;
 
 pub use pose::{quaternion_to_rotvec, rotvec_to_quaternion, Pose};
 
-/// Joint positions of a six-axis arm, in radians, in the order of DESIGN.md §7 (base to wrist 3).
+/// Joint positions of a six-axis arm, in radians, in the order of `docs/design.md` §7 (base to
+/// wrist 3).
 pub type Joints = [f64; 6];
 
 /// Standard-DH twist angles `alpha_i` shared by all UR arms, in radians.
@@ -85,7 +86,7 @@ pub struct UrGeometry {
 }
 
 impl UrGeometry {
-    /// The UR5e's nominal parameters (DESIGN.md §7).
+    /// The UR5e's nominal parameters (`docs/design.md` §7).
     pub const UR5E: Self = Self {
         d1: 0.1625,
         a2: -0.425,

@@ -2,7 +2,7 @@
 //! streaming decoder for TCP byte streams.
 //!
 //! Everything here is pure code over byte slices (no sockets, no clocks), written from the
-//! project's RTDE specification (`SPEC.md` §1-4). Every multi-byte number is big-endian; a
+//! project's RTDE specification (`docs/rtde.md` §1-4). Every multi-byte number is big-endian; a
 //! package is `u16 size` (the whole package, this 3-byte header included) + `u8 type` + payload.
 //!
 //! * [`Decoder`] turns arbitrary TCP reads (split or merged packages) into whole [`Frame`]s, with
@@ -1237,7 +1237,7 @@ mod tests {
 
     #[test]
     fn control_type_codes_match_spec_table() {
-        // SPEC §1 table: ASCII letter, decimal and hex columns.
+        // docs/rtde.md §1 table: ASCII letter, decimal and hex columns.
         let expected = [
             (
                 PackageType::RequestProtocolVersion,
@@ -1285,7 +1285,7 @@ mod tests {
 
     #[test]
     fn control_golden_protocol_version() {
-        // SPEC §2 golden bytes: "V request 00 05 56 00 02; V accept 00 04 56 01".
+        // docs/rtde.md §2 golden bytes: "V request 00 05 56 00 02; V accept 00 04 56 01".
         let req = request_roundtrip(&hex("00 05 56 00 02"), ProtocolVersion::V1);
         assert_eq!(req, Request::RequestProtocolVersion { version: 2 });
         for v in [ProtocolVersion::V1, ProtocolVersion::V2] {
@@ -1294,7 +1294,7 @@ mod tests {
                 Reply::ProtocolVersion { accepted: true }
             );
         }
-        // A rejection is the same package with 0 (SPEC §2: "u8 accepted (1/0)").
+        // A rejection is the same package with 0 (docs/rtde.md §2: "u8 accepted (1/0)").
         assert_eq!(
             reply_roundtrip(&hex("00 04 56 00"), ProtocolVersion::V1),
             Reply::ProtocolVersion { accepted: false }
@@ -1303,7 +1303,7 @@ mod tests {
 
     #[test]
     fn control_golden_controller_version() {
-        // SPEC §2: "v request 00 03 76; v reply for 5.11.1.108318
+        // docs/rtde.md §2: "v request 00 03 76; v reply for 5.11.1.108318
         // 00 13 76 00000005 0000000b 00000001 0001a71e".
         let req = request_roundtrip(&hex("00 03 76"), ProtocolVersion::V2);
         assert_eq!(req, Request::GetUrControlVersion);
@@ -1329,7 +1329,7 @@ mod tests {
         assert!(v.check_output_frequency(500.5).is_err());
         assert!(v.check_output_frequency(0.0).is_err());
         assert!(v.check_output_frequency(f64::NAN).is_err());
-        // SPEC §4: "major 3 = CB3 (max 125 Hz)".
+        // docs/rtde.md §4: "major 3 = CB3 (max 125 Hz)".
         let cb3 = ControllerVersion {
             major: 3,
             minor: 15,
@@ -1342,8 +1342,9 @@ mod tests {
 
     #[test]
     fn control_golden_setup_outputs() {
-        // SPEC §2: "O v2 request for timestamp,actual_q at 125 Hz: 00 1d 4f 405f400000000000 +
-        // 18 ASCII bytes; reply 00 13 4f 01 + DOUBLE,VECTOR6D. (500.0 Hz = 407f400000000000.)"
+        // docs/rtde.md §2: "O v2 request for timestamp,actual_q at 125 Hz: 00 1d 4f
+        // 405f400000000000 + 18 ASCII bytes; reply 00 13 4f 01 + DOUBLE,VECTOR6D. (500.0 Hz =
+        // 407f400000000000.)"
         let mut bytes = hex("00 1d 4f 405f400000000000");
         bytes.extend_from_slice(b"timestamp,actual_q");
         let req = request_roundtrip(&bytes, ProtocolVersion::V2);
@@ -1374,7 +1375,8 @@ mod tests {
             }
         );
 
-        // Protocol 1 (SPEC §2 table "O (v1)"): names only, types only; sizes shrink by 8 and 1.
+        // Protocol 1 (docs/rtde.md §2 table "O (v1)"): names only, types only; sizes shrink by 8
+        // and 1.
         let mut v1 = hex("00 15 4f");
         v1.extend_from_slice(b"timestamp,actual_q");
         let req = request_roundtrip(&v1, ProtocolVersion::V1);
@@ -1399,7 +1401,7 @@ mod tests {
 
     #[test]
     fn control_golden_setup_inputs_start_pause() {
-        // SPEC §2: "I reply 00 10 49 01 + DOUBLE,INT32"; request = names only (table "I").
+        // docs/rtde.md §2: "I reply 00 10 49 01 + DOUBLE,INT32"; request = names only (table "I").
         let mut bytes = hex("00 10 49 01");
         bytes.extend_from_slice(b"DOUBLE,INT32");
         for v in [ProtocolVersion::V1, ProtocolVersion::V2] {
@@ -1422,7 +1424,7 @@ mod tests {
             Request::SetupInputs { names }
         );
 
-        // SPEC §2: "S 00 03 53 / 00 04 53 01; P 00 03 50 / 00 04 50 01".
+        // docs/rtde.md §2: "S 00 03 53 / 00 04 53 01; P 00 03 50 / 00 04 50 01".
         assert_eq!(
             request_roundtrip(&hex("00 03 53"), ProtocolVersion::V2),
             Request::Start
@@ -1439,7 +1441,7 @@ mod tests {
 
     #[test]
     fn control_golden_data_packages() {
-        // SPEC §2: "U input 00 10 55 01 3ff8000000000000 00000007" (recipe 1: 1.5, 7).
+        // docs/rtde.md §2: "U input 00 10 55 01 3ff8000000000000 00000007" (recipe 1: 1.5, 7).
         let bytes = hex("00 10 55 01 3ff8000000000000 00000007");
         let req = request_roundtrip(&bytes, ProtocolVersion::V2);
         assert_eq!(
@@ -1449,7 +1451,8 @@ mod tests {
                 values: &bytes[4..]
             }
         );
-        // SPEC §2: "U output v2 for that recipe: 00 3c 55 01 + 8 + 48 value bytes (60 total)".
+        // docs/rtde.md §2: "U output v2 for that recipe: 00 3c 55 01 + 8 + 48 value bytes (60
+        // total)".
         let mut out = hex("00 3c 55 01");
         out.extend((0..56).map(|i| i as u8));
         let reply = reply_roundtrip(&out, ProtocolVersion::V2);
@@ -1460,7 +1463,7 @@ mod tests {
                 values: &out[4..]
             }
         );
-        // Protocol 1 output (SPEC §2 "U out (v1)"): no id byte, so 59 bytes.
+        // Protocol 1 output (docs/rtde.md §2 "U out (v1)"): no id byte, so 59 bytes.
         let mut v1 = hex("00 3b 55");
         v1.extend((0..56).map(|i| i as u8));
         let reply = reply_roundtrip(&v1, ProtocolVersion::V1);
@@ -1475,7 +1478,8 @@ mod tests {
 
     #[test]
     fn control_golden_text_messages() {
-        // SPEC §2: "M v2 00 0b 4d 02 6869 03 737263 03" = "hi" from "src" at level 3 (info).
+        // docs/rtde.md §2: "M v2 00 0b 4d 02 6869 03 737263 03" = "hi" from "src" at level 3
+        // (info).
         let bytes = hex("00 0b 4d 02 6869 03 737263 03");
         let text = TextMessage {
             level: MessageLevel::Info,
@@ -1492,7 +1496,7 @@ mod tests {
         );
         assert_eq!(text.message_lossy(), "hi");
         assert_eq!(text.source_lossy(), "src");
-        // SPEC §2 "M (v1)": u8 level + message bytes (rest of package). Level 1 = error.
+        // docs/rtde.md §2 "M (v1)": u8 level + message bytes (rest of package). Level 1 = error.
         let v1 = hex("00 07 4d 01 6f6f70");
         let reply = reply_roundtrip(&v1, ProtocolVersion::V1);
         let expected = TextMessage {
@@ -1501,12 +1505,12 @@ mod tests {
             source: b"",
         };
         assert_eq!(reply, Reply::TextMessage(expected));
-        // Clients send no text under protocol 1 (SPEC §2 "M (v1)" request column is empty).
+        // Clients send no text under protocol 1 (docs/rtde.md §2 "M (v1)" request column is empty).
         assert!(Request::decode(one_frame(&v1), ProtocolVersion::V1).is_err());
         assert!(Request::TextMessage(expected)
             .encode(ProtocolVersion::V1)
             .is_err());
-        // Levels (SPEC §2: 0 exception, 1 error, 2 warning, 3 info).
+        // Levels (docs/rtde.md §2: 0 exception, 1 error, 2 warning, 3 info).
         for code in 0..=255u8 {
             assert_eq!(MessageLevel::from_code(code).code(), code);
         }
@@ -1588,7 +1592,7 @@ mod tests {
 
     #[test]
     fn control_hostile_headers_are_errors() {
-        // Size below the header (SPEC §1: "size < 3 is a framing error").
+        // Size below the header (docs/rtde.md §1: "size < 3 is a framing error").
         for size in 0..3u8 {
             let err = peek_frame_len(&[0, size], MAX_PACKAGE_LEN).unwrap_err();
             assert!(is_protocol(&err, "smaller than the 3-byte header"), "{err}");

@@ -2,8 +2,8 @@
 //!
 //! A recipe is what one `CONTROL_PACKAGE_SETUP_OUTPUTS` / `_INPUTS` exchange agrees on: the
 //! variable names the client sent, in order, the type the controller answered for each, and the
-//! recipe id it assigned (SPEC §2-4). A data package then carries the values back to back in
-//! recipe order, big-endian, with no padding, so a [`Recipe`] knows the byte offset of every
+//! recipe id it assigned (`docs/rtde.md` §2-4). A data package then carries the values back to back
+//! in recipe order, big-endian, with no padding, so a [`Recipe`] knows the byte offset of every
 //! field and the exact size of every package.
 //!
 //! The real-time loop uses [`Recipe::decode_into`] on each output package and
@@ -15,7 +15,7 @@ use std::fmt;
 use super::protocol::{PackageType, Reader, HEADER_LEN, MAX_PACKAGE_LEN};
 use crate::{Error, Result};
 
-/// The longest comma-separated name list a setup request may carry (UR manual; SPEC §4).
+/// The longest comma-separated name list a setup request may carry (UR manual; `docs/rtde.md` §4).
 pub const MAX_NAME_LIST_LEN: usize = 2048;
 
 /// The type answered for a variable that does not exist in that direction or version.
@@ -23,7 +23,7 @@ pub const NOT_FOUND: &str = "NOT_FOUND";
 /// The type answered for an input variable owned by another session or a fieldbus adapter.
 pub const IN_USE: &str = "IN_USE";
 
-/// The type of one RTDE variable (SPEC §3).
+/// The type of one RTDE variable (`docs/rtde.md` §3).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum FieldType {
     /// One byte, 0 or 1.
@@ -459,7 +459,7 @@ pub fn join_names<S: AsRef<str>>(names: &[S]) -> Result<String> {
 }
 
 /// Splits a name (or type) list received in a setup package, skipping empty entries: `ur_rtde`
-/// sends a trailing comma after the last name (SPEC §4).
+/// sends a trailing comma after the last name (`docs/rtde.md` §4).
 pub fn split_names(list: &str) -> impl Iterator<Item = &str> {
     list.split(',').filter(|name| !name.is_empty())
 }
@@ -849,7 +849,7 @@ mod tests {
 
     #[test]
     fn control_field_types_match_spec_table() {
-        // SPEC §3 table: type name and bytes.
+        // docs/rtde.md §3 table: type name and bytes.
         let expected = [
             ("BOOL", 1),
             ("UINT8", 1),
@@ -880,8 +880,9 @@ mod tests {
 
     #[test]
     fn control_golden_output_recipe() {
-        // SPEC §2: O v2 reply `00 13 4f 01` + "DOUBLE,VECTOR6D" for names timestamp,actual_q;
-        // then "U output v2 for that recipe: 00 3c 55 01 + 8 + 48 value bytes (60 total)".
+        // docs/rtde.md §2: O v2 reply `00 13 4f 01` + "DOUBLE,VECTOR6D" for names
+        // timestamp,actual_q; then "U output v2 for that recipe: 00 3c 55 01 + 8 + 48 value bytes
+        // (60 total)".
         let mut reply = hex("00 13 4f 01");
         reply.extend_from_slice(b"DOUBLE,VECTOR6D");
         let (frame, _) = parse_frame(&reply, MAX_PACKAGE_LEN).unwrap().unwrap();
@@ -923,8 +924,8 @@ mod tests {
 
     #[test]
     fn control_golden_input_recipe() {
-        // SPEC §2: "I reply 00 10 49 01 + DOUBLE,INT32; U input 00 10 55 01 3ff8000000000000
-        // 00000007" (names as UR's client sends them, PROBE.md item 11).
+        // docs/rtde.md §2: "I reply 00 10 49 01 + DOUBLE,INT32; U input 00 10 55 01
+        // 3ff8000000000000 00000007" (names as UR's client sends them, docs/rtde.md §14.11).
         let names = ["input_double_register_24", "input_int_register_24"];
         let recipe =
             Recipe::from_setup_reply(Direction::Input, &names, Some(1), "DOUBLE,INT32").unwrap();
@@ -947,8 +948,8 @@ mod tests {
 
     #[test]
     fn control_every_type_has_golden_bytes() {
-        // Big-endian layouts of SPEC §3 ("struct" column: ? B I Q i d 3d 6d 6i 6I), one field
-        // of each type in one input recipe, id 3.
+        // Big-endian layouts of docs/rtde.md §3 ("struct" column: ? B I Q i d 3d 6d 6i 6I), one
+        // field of each type in one input recipe, id 3.
         let fields: Vec<(String, FieldType)> = FieldType::ALL
             .iter()
             .enumerate()
@@ -995,8 +996,8 @@ mod tests {
 
     #[test]
     fn control_not_found_and_in_use_name_the_field() {
-        // SPEC §2/§4: NOT_FOUND for an unknown name, IN_USE for an owned input; PROBE.md
-        // items 4-5 (ur_rtde's recv_not_found / ctrl_in_use experiments).
+        // docs/rtde.md §2/§4: NOT_FOUND for an unknown name, IN_USE for an owned input; docs/rtde.md
+        // §14.4-5 (what ur_rtde does on each).
         let names = ["timestamp", "actual_TCP_forc", "actual_q"];
         let err = Recipe::from_setup_reply(
             Direction::Output,
@@ -1113,7 +1114,8 @@ mod tests {
             );
             assert!(check_name(bad).is_err());
         }
-        // The name-list limit of SPEC §4 (2048 bytes): 1024 one-letter names are 2047 bytes.
+        // The name-list limit of docs/rtde.md §4 (2048 bytes): 1024 one-letter names are 2047
+        // bytes.
         let fits: Vec<(String, FieldType)> = (0..1024)
             .map(|_| ("a".into(), FieldType::Vector6d))
             .collect();
@@ -1131,7 +1133,7 @@ mod tests {
             join_names(&["timestamp", "actual_q"]).unwrap(),
             "timestamp,actual_q"
         );
-        // ur_rtde's trailing comma (SPEC §4).
+        // ur_rtde's trailing comma (docs/rtde.md §4).
         assert_eq!(
             split_names("timestamp,actual_q,").collect::<Vec<_>>(),
             ["timestamp", "actual_q"]

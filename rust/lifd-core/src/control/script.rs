@@ -1,4 +1,4 @@
-//! Our `URScript` servo program, `lifd_servo` (SPEC §8), generated from its parameters.
+//! Our `URScript` servo program, `lifd_servo` (`docs/rtde.md` §8), generated from its parameters.
 //!
 //! The program runs on the controller and is the other half of the register protocol the loop
 //! speaks (register base `b`, default 24; the simulator's emulator in

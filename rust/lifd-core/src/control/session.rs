@@ -1,5 +1,5 @@
-//! A TCP RTDE session with a controller (SPEC §1-5), plus the two side channels the control
-//! loop needs: script upload (port 30003) and the dashboard (port 29999).
+//! A TCP RTDE session with a controller (`docs/rtde.md` §1-5), plus the two side channels the
+//! control loop needs: script upload (port 30003) and the dashboard (port 29999).
 //!
 //! [`Session::connect`] negotiates protocol 2 (falling back to 1 when the controller refuses)
 //! and reads the controller version; [`Session::setup_outputs`] / [`Session::setup_inputs`]

@@ -6,21 +6,21 @@
 //! Every control period the loop calls [`Streamer::follow`] with the [`Schedule`]; it takes the
 //! schedule's target at the streamer's clock ([`Schedule::target_after`]) and returns the next
 //! commanded `(q, qd, qdd)`. The schedule is Diffusion Policy's piecewise-linear plan of timed
-//! waypoints (ANCHOR_DP §1). The streamer does not chase the moving point of that polyline (a
-//! state-to-state planner aimed at a point that keeps moving lags it by tens of milliseconds, and a
-//! target velocity the state cannot reach in one tick makes it back up first: the "rollback" of
-//! ANCHOR_DP §3). Instead it aims at the *next waypoint*, to be reached *at its time*, passing
-//! through it with the velocity and acceleration of a smooth interpolation of the neighbouring
-//! waypoints (at rest where a joint turns around, and at the last one). Ruckig's `minimum_duration`
-//! makes the arrival exactly on time whenever the limits allow it. When they do not, the following
-//! ticks aim at the waypoint after the missed one, so a stream that fell behind catches up along
-//! the plan instead of arriving late at every waypoint in turn (each late arrival would start the
-//! next segment behind, and the lag would compound). All joints stay time-synchronised (Ruckig's
-//! mixed per-joint synchronisation stretches the synchronised joints to the slowest one anyway, and
-//! in `rsruckig` 3.0.1 it produced profiles that broke the jerk limit in our tests). Re-planning
-//! starts from the streamer's own previous output, never from the measured state, so the command is
-//! continuous in position, velocity and acceleration across every change of plan and never exceeds
-//! the velocity, acceleration and jerk limits.
+//! waypoints (`docs/dp-baseline.md` §1). The streamer does not chase the moving point of that
+//! polyline (a state-to-state planner aimed at a point that keeps moving lags it by tens of
+//! milliseconds, and a target velocity the state cannot reach in one tick makes it back up first:
+//! the "rollback" of `docs/dp-baseline.md` §3). Instead it aims at the *next waypoint*, to be
+//! reached *at its time*, passing through it with the velocity and acceleration of a smooth
+//! interpolation of the neighbouring waypoints (at rest where a joint turns around, and at the last
+//! one). Ruckig's `minimum_duration` makes the arrival exactly on time whenever the limits allow
+//! it. When they do not, the following ticks aim at the waypoint after the missed one, so a stream
+//! that fell behind catches up along the plan instead of arriving late at every waypoint in turn
+//! (each late arrival would start the next segment behind, and the lag would compound). All joints
+//! stay time-synchronised (Ruckig's mixed per-joint synchronisation stretches the synchronised
+//! joints to the slowest one anyway, and in `rsruckig` 3.0.1 it produced profiles that broke the
+//! jerk limit in our tests). Re-planning starts from the streamer's own previous output, never from
+//! the measured state, so the command is continuous in position, velocity and acceleration across
+//! every change of plan and never exceeds the velocity, acceleration and jerk limits.
 //!
 //! # Real time
 //!
@@ -46,7 +46,7 @@
 
 #![allow(
     clippy::doc_markdown,
-    reason = "robot and document names (UR5e, ANCHOR_DP) are not code"
+    reason = "robot and document names in prose (UR5e, the docs) are not code"
 )]
 
 mod schedule;

@@ -1,4 +1,4 @@
-//! The Scene Contradiction Index (paper eq. 19, DESIGN.md §4).
+//! The Scene Contradiction Index (paper eq. 19, `docs/design.md` §4).
 //!
 //! `c_t = (1/M) Σ_m cos(ŝ_{t,Π_t(m)}, s*_{t,m})` with `Π_t` the assignment of teacher tokens to
 //! generated tokens that minimises the total cosine distance, and `SCI = 1 − mean_{t ≥ W} c_t`

@@ -1,6 +1,6 @@
-//! The synthetic 10 Hz chunked policy stream of ANCHOR_DP §2.3: a circle traced by a policy
-//! that predicts action chunks, each chunk off the true path by its own small offset, scheduled
-//! the way Diffusion Policy's `eval_real_robot.py` schedules them.
+//! The synthetic 10 Hz chunked policy stream of `docs/dp-baseline.md` §2.3: a circle traced by a
+//! policy that predicts action chunks, each chunk off the true path by its own small offset,
+//! scheduled the way Diffusion Policy's `eval_real_robot.py` schedules them.
 
 use nalgebra::Vector3;
 

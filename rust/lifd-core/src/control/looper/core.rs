@@ -212,9 +212,9 @@ pub struct CoreConfig {
     pub gain: f64,
     /// Deceleration of stops the controller performs [rad/s²].
     pub stop_deceleration: f64,
-    /// Stream gap that makes the loop hold, in periods (SPEC: 1.5).
+    /// Stream gap that makes the loop hold, in periods (`docs/rtde.md` §9: 1.5).
     pub silence_hold: f64,
-    /// Stream gap that faults the loop, in periods (SPEC: 3).
+    /// Stream gap that faults the loop, in periods (`docs/rtde.md` §9: 3).
     pub silence_fault: f64,
 }
 

@@ -4,7 +4,7 @@
 
 #![allow(
     clippy::doc_markdown,
-    reason = "document names (ANCHOR_DP) are not code"
+    reason = "names in prose (documents, Diffusion Policy's terms) are not code"
 )]
 
 use super::{check_finite, check_time, JointLimits, JointTarget, DOF, TIME_EPS};
@@ -33,7 +33,8 @@ pub enum WaypointOutcome {
     },
 }
 
-/// A plan of timed joint-space waypoints with Diffusion Policy's semantics (ANCHOR_DP §1).
+/// A plan of timed joint-space waypoints with Diffusion Policy's semantics (`docs/dp-baseline.md`
+/// §1).
 ///
 /// The plan is a polyline through [`Knot`]s, held at its ends (before the first and after the
 /// last knot the position is constant).
