@@ -1,20 +1,38 @@
+import argparse
 import json
 
 import numpy as np
 import pytest
 import yaml
 
-from lifd.cli.main import main
+from lifd.cli.main import build_parser, main
 from lifd.sci import scene_contradiction
+
+# The subcommands the README and CONTRIBUTING.md document.
+DOCUMENTED = {"demo", "config", "sci", "train", "sim-robot", "data", "eval", "diagnose", "deploy"}
+
+
+def _subcommands() -> dict[str, str]:
+    """Name -> help line of every subcommand the parser registers."""
+    parser = build_parser()
+    (action,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    helps = {choice.dest: choice.help or "" for choice in action._choices_actions}
+    return {name: helps.get(name, "") for name in action.choices}
 
 
 def test_help_lists_every_subcommand(capsys):
+    commands = _subcommands()
+    assert set(commands) == DOCUMENTED
     with pytest.raises(SystemExit) as exit_info:
         main(["--help"])
     assert exit_info.value.code == 0
     out = capsys.readouterr().out
-    for command in ("demo", "config", "sci"):
-        assert command in out
+    listed = {
+        line.split()[0] for line in out.splitlines() if line.startswith("    ") and line.split()
+    }
+    assert listed >= DOCUMENTED, DOCUMENTED - listed
+    for name, text in commands.items():
+        assert text, f"lifd {name} has no help line"
 
 
 def test_config_show_applies_overrides(capsys):

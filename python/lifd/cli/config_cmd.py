@@ -51,6 +51,9 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if not args.path:
         raise ConfigError("lifd config save needs an output path")
-    config.save(cfg, args.path)
+    try:
+        config.save(cfg, args.path)
+    except OSError as e:
+        raise ConfigError(f"cannot write {args.path!r}: {e.strerror or e}") from e
     print(f"wrote {args.path}")
     return 0

@@ -10,6 +10,7 @@ comma-separated, optionally labelled (``staged=runs/staged``). The trivially bad
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shutil
 from pathlib import Path
@@ -204,7 +205,10 @@ def run_settings(
 
 
 def _prepare_out(out: Path, record: Any, overwrite: bool) -> None:  # noqa: ANN401
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"--out {str(out)!r} cannot be created: {e}") from e
     for path in (record.store, record.video_dir):
         if path is None or not os.path.exists(path):
             continue
@@ -213,8 +217,28 @@ def _prepare_out(out: Path, record: Any, overwrite: bool) -> None:  # noqa: ANN4
         shutil.rmtree(path)
 
 
+def remove_empty_tree(path: Path) -> None:
+    """Remove ``path`` if it holds nothing but empty folders (never a file)."""
+    if not path.is_dir():
+        return
+    for folder, _, _ in sorted(os.walk(path), key=lambda entry: -len(entry[0])):
+        with contextlib.suppress(OSError):  # not empty: a file (or a kept folder) below
+            os.rmdir(folder)
+
+
 def run(args: argparse.Namespace) -> int:
-    """Executes ``lifd eval``."""
+    """Executes ``lifd eval``; a run that fails leaves no empty ``--out`` folder behind."""
+    out = Path(args.out)
+    existed = out.exists()
+    try:
+        return _run(args)
+    except BaseException:
+        if not existed:
+            remove_empty_tree(out)
+        raise
+
+
+def _run(args: argparse.Namespace) -> int:
     from lifd.eval.report import summarize, summary_markdown, write_report
     from lifd.eval.rollout import Perturbation
 

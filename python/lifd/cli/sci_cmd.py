@@ -14,6 +14,7 @@ from numpy.typing import NDArray
 from lifd import sci
 from lifd.cli.table import format_table
 from lifd.errors import InvalidInputError, ShapeError
+from lifd.files import write_text_atomic
 
 
 def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action is private
@@ -31,19 +32,41 @@ def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action i
     parser.set_defaults(run=run)
 
 
+_NPY_MAGIC = b"\x93NUMPY"
+
+
 def _open(path: str) -> NDArray[Any]:
     p = Path(path)
     if not p.is_file():
         raise InvalidInputError(f"no such file: {path}")
     try:
+        with open(p, "rb") as f:
+            magic = f.read(len(_NPY_MAGIC))
+    except OSError as e:
+        raise InvalidInputError(f"cannot read {path}: {e}") from e
+    if magic != _NPY_MAGIC:
+        # np.load takes any other file for a pickle and says so; it is simply not a .npy file
+        raise InvalidInputError(f"{path} is not a .npy file (no NumPy header)")
+    try:
         arr: NDArray[Any] = np.load(p, mmap_mode="r", allow_pickle=False)
-    except ValueError as e:
+    except (ValueError, OSError, EOFError) as e:
         raise InvalidInputError(f"{path} is not a readable .npy array: {e}") from e
     return arr
 
 
+def _check_json_target(path: str) -> None:
+    """Refuse a ``--json`` destination that cannot be written, before any scoring."""
+    parent = Path(path).parent
+    if not parent.is_dir():
+        raise InvalidInputError(f"--json {path}: folder {parent} does not exist")
+    if Path(path).is_dir():
+        raise InvalidInputError(f"--json {path} is a folder")
+
+
 def run(args: argparse.Namespace) -> int:
     """Executes ``lifd sci``."""
+    if args.json:
+        _check_json_target(args.json)
     g, t = _open(args.generated), _open(args.teacher)
     if g.ndim != t.ndim or g.ndim not in (3, 4):
         raise ShapeError(
@@ -53,6 +76,8 @@ def run(args: argparse.Namespace) -> int:
         g, t = g[None], t[None]
     if g.shape[0] != t.shape[0]:
         raise ShapeError(f"generated has {g.shape[0]} episodes but teacher has {t.shape[0]}")
+    if g.shape[0] == 0:
+        raise ShapeError(f"no episodes: generated {g.shape} and teacher {t.shape} have B = 0")
 
     def pairs() -> Iterator[tuple[NDArray[Any], NDArray[Any]]]:
         for b in range(g.shape[0]):
@@ -66,6 +91,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"\nmean SCI over {len(results)} episode(s): {np.mean([r.sci for r in results]):.4f}")
     if args.json:
         payload = [{"episode": b, "sci": r.sci, "c": r.c.tolist()} for b, r in enumerate(results)]
-        Path(args.json).write_text(json.dumps(payload) + "\n")
+        try:
+            write_text_atomic(args.json, json.dumps(payload) + "\n")
+        except OSError as e:
+            raise InvalidInputError(f"cannot write --json {args.json}: {e}") from e
         print(f"wrote {args.json}")
     return 0

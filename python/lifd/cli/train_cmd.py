@@ -14,7 +14,7 @@ from typing import Any
 
 from lifd.cli.config_cmd import add_config_arguments, resolve
 from lifd.cli.table import format_table
-from lifd.errors import ConfigError
+from lifd.errors import CheckpointError, ConfigError
 
 STAGES = ("look", "teacher", "imagine", "policy", "staged", "joint")
 _STORE_STAGES = ("imagine", "policy", "staged", "joint")
@@ -150,6 +150,8 @@ def run(args: argparse.Namespace) -> int:
             encoder = default
         if encoder is None:
             print("no stage-1 encoder given or found: the teacher reads an unadapted E")
+        else:
+            check_weights(cfg, encoder, "--encoder", "encoder")
         result = train_teacher(
             cfg,
             out,
@@ -171,6 +173,55 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(["metric", "before", "after"], rows))
     print(f"wrote {out}/ ({files}, report.json, metrics.jsonl)")
     return 0
+
+
+def check_weights(cfg: Any, path: str | Path, flag: str, what: str) -> None:  # noqa: ANN401
+    """Refuse a weights file that cannot be loaded into ``what`` of ``cfg``, before training.
+
+    Only the safetensors header is read (names and shapes); the module it is compared with
+    is built on the meta device, so nothing is allocated.
+
+    Args:
+        cfg: the run's `lifd.config.LifdConfig`.
+        path: the ``.safetensors`` file.
+        flag: the option that named it (``--encoder``), for the message.
+        what: ``encoder``, ``teacher`` or ``Imagine``.
+
+    Raises:
+        CheckpointError: no such file, not a safetensors file, or keys missing or mis-shaped
+            for this config (extra keys are fine: a stage-1 file also holds its heads).
+    """
+    import torch
+    from safetensors import SafetensorError, safe_open
+
+    from lifd.look.encoder import LookEncoder
+    from lifd.train.parts import fresh_imagine, fresh_teacher
+
+    shown = f"{flag} {str(path)!r}"
+    if not Path(path).is_file():
+        raise CheckpointError(f"{shown}: no such file")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}  # noqa: SIM118 - safe_open is not iterable
+    except (OSError, ValueError, SafetensorError) as e:
+        raise CheckpointError(f"{shown} is not a readable safetensors file: {e}") from None
+    module: torch.nn.Module
+    with torch.random.fork_rng(devices=[]), torch.device("meta"):
+        if what == "encoder":
+            module = LookEncoder(cfg.encoder, heads=())
+        elif what == "teacher":
+            module = fresh_teacher(cfg)
+        else:
+            module = fresh_imagine(cfg)
+        own = {k: tuple(v.shape) for k, v in module.state_dict().items()}
+    missing = sorted(set(own) - set(shapes))
+    bad = sorted(k for k in own if k in shapes and shapes[k] != own[k])
+    if missing or bad:
+        raise CheckpointError(
+            f"{shown} does not fit the {what} of config {cfg.name!r} (another preset or "
+            f"stage?): {len(missing)} missing key(s) {missing[:3]}, {len(bad)} mis-shaped "
+            f"{[(k, shapes[k], own[k]) for k in bad[:3]]}"
+        )
 
 
 def _default(given: str | None, path: str, what: str) -> str | None:
@@ -234,11 +285,15 @@ def _run_store_stage(args: argparse.Namespace, cfg: Any, out: Path) -> int:  # n
             return 0
         common["cache_dir"] = args.cache
         encoder = _default(args.encoder, f"runs/look-{name}/encoder.safetensors", "encoder")
+        if encoder is not None:
+            check_weights(cfg, encoder, "--encoder", "encoder")
         result: Any
         if args.stage == "imagine":
             from lifd.train.imagine import train_imagine
 
             teacher = _default(args.teacher, f"runs/teacher-{name}/teacher.safetensors", "teacher")
+            if teacher is not None:
+                check_weights(cfg, teacher, "--teacher", "teacher")
             result = train_imagine(
                 cfg, args.store, out, encoder_path=encoder, teacher_path=teacher, **common
             )
@@ -247,6 +302,10 @@ def _run_store_stage(args: argparse.Namespace, cfg: Any, out: Path) -> int:  # n
 
             teacher = _default(args.teacher, f"runs/teacher-{name}/teacher.safetensors", "teacher")
             imagine = _default(args.imagine, f"runs/imagine-{name}/imagine.safetensors", "Imagine")
+            if teacher is not None:
+                check_weights(cfg, teacher, "--teacher", "teacher")
+            if imagine is not None:
+                check_weights(cfg, imagine, "--imagine", "Imagine")
             result = train_policy(
                 cfg,
                 args.store,

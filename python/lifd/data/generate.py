@@ -375,7 +375,15 @@ def _resolve(config: GenerateConfig) -> tuple[SuiteEntry, Suite, tuple[str, ...]
 
 def _open_store(out: Path, fields: list[Field]) -> EpisodeStore:
     if not out.exists() or (out.is_dir() and not any(out.iterdir())):
-        out.parent.mkdir(parents=True, exist_ok=True)
+        for parent in out.parents:  # the nearest existing ancestor must be a folder
+            if parent.exists():
+                if not parent.is_dir():
+                    raise ConfigError(f"--out {str(out)!r}: {str(parent)!r} is not a folder")
+                break
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"--out {str(out)!r} cannot be created: {exc}") from exc
         return EpisodeStore.create(out, fields)
     try:
         return EpisodeStore.open(out, writable=True, fields=fields)

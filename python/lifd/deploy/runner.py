@@ -29,6 +29,7 @@ is committed.
 from __future__ import annotations
 
 import contextlib
+import math
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -40,7 +41,7 @@ from lifd.control.robot import ControlLimits, UR5eController
 from lifd.deploy.camera import CameraSource, SimCamera, fit_image, open_camera
 from lifd.deploy.gripper import Gripper, NoGripper, RtdeGripper
 from lifd.deploy.options import SIM_SILENCE_FAULT, DeployConfig
-from lifd.deploy.policies import build_policy
+from lifd.deploy.policies import SIM_ONLY, build_policy, check_checkpoint
 from lifd.deploy.recorder import DeployRecorder
 from lifd.deploy.report import DeployResult, EpisodeOutcome, summarize, write_json
 from lifd.deploy.timing import check_action, stamp_actions
@@ -51,6 +52,7 @@ __all__ = ["DeployConfig", "DeployResult", "EpisodeOutcome", "deploy"]
 
 ACTION_DIM = 7
 REAL_MAX_STEPS = 300
+_MAX_FREQUENCY = 500.0  # the e-Series' RTDE output rate; a CB3 refuses above 125 itself
 
 
 def _target_box(limits: ControlLimits, simulated: bool) -> tuple[np.ndarray[Any, Any], ...]:
@@ -203,6 +205,7 @@ def deploy(cfg: DeployConfig, policy: Policy | None = None) -> DeployResult:
     from lifd.eval.seeds import episode_seed
 
     out_dir = Path(cfg.out)
+    _check_before_camera(cfg, out_dir, check_policy=policy is None)
     camera = open_camera(cfg.camera)
     recorder: DeployRecorder | None = None
     episodes: list[EpisodeOutcome] = []
@@ -228,7 +231,10 @@ def deploy(cfg: DeployConfig, policy: Policy | None = None) -> DeployResult:
         if side is not None:
             _warm_up(policy, image_size, task_instruction(camera, cfg))
         max_steps = _max_steps(cfg, task)
-        out_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"--out {str(out_dir)!r} cannot be created: {exc}") from exc
         recorder = DeployRecorder(store_path, image_size)
         bar = _progress(cfg, max_steps)
         for index in range(cfg.episodes):
@@ -263,6 +269,29 @@ def deploy(cfg: DeployConfig, policy: Policy | None = None) -> DeployResult:
     summary["stored_episodes"] = stored
     write_json(out_dir / "deploy.json", summary)
     return DeployResult(episodes, summary, error)
+
+
+def _check_before_camera(cfg: DeployConfig, out_dir: Path, *, check_policy: bool) -> None:
+    """Refuse bad flags before the camera (or anything else) is opened.
+
+    Raises:
+        ConfigError: ``--frequency`` outside (0, 500] Hz, ``--out`` an existing non-folder,
+            ``--policy`` neither a baseline nor a folder.
+        CheckpointError: ``--policy`` a folder `check_checkpoint` refuses.
+    """
+    if not (math.isfinite(cfg.frequency) and 0.0 < cfg.frequency <= _MAX_FREQUENCY):
+        raise ConfigError(f"--frequency must be in (0, {_MAX_FREQUENCY:g}] Hz, got {cfg.frequency}")
+    if cfg.frequency < cfg.rate:
+        raise ConfigError(
+            f"--frequency ({cfg.frequency:g} Hz) must be at least --rate ({cfg.rate:g} Hz)"
+        )
+    for parent in (out_dir, *out_dir.parents):
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError(f"--out {str(out_dir)!r}: {str(parent)!r} is not a folder")
+            break
+    if check_policy and cfg.policy not in ("hold", *SIM_ONLY):
+        check_checkpoint(cfg.policy, cfg.preset)
 
 
 def task_instruction(camera: CameraSource, cfg: DeployConfig) -> str | None:
