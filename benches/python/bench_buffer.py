@@ -47,22 +47,7 @@ camera; 0 is a noiseless render), against which it compares
 
 The table then also reports the bytes each backend's files take and the ratio to the raw data.
 
-Measured (``--compressed --episodes 40 --steps 150 --repeat 2 --batches 10``, 0.84 GiB raw, on a
-2-core Intel Xeon VM without GPU, shared and under load, HDF5 2.0 / h5py 3.16; windows/s, file
-ratio, append steps/s):
-
-=============  ==========================  ==========================
-backend        noise 2 (camera-like)       noise 0 (clean render)
-=============  ==========================  ==========================
-h5py gzip      21 w/s, 1.54x, 59 st/s      87 w/s, 11.5x, 287 st/s
-h5py lzf       25 w/s, 1.19x, 139 st/s     59 w/s, 6.39x, 532 st/s
-lifd (raw)     338 w/s, 1.00x, 2016 st/s   543 w/s, 1.00x, 1805 st/s
-lifd lz4       311 w/s, 1.00x, 1125 st/s   206 w/s, 7.85x, 1526 st/s
-numpy (RAM)    361 w/s                     726 w/s
-=============  ==========================  ==========================
-
-LZ4 cannot shrink noisy frames (every step is kept raw, read at nearly the raw store's rate);
-on clean renders it is 7.9x smaller at 2.4x h5py gzip's window rate and 5x its append rate.
+The measured table (backends, file ratios, append rates) is in docs/experiments.md.
 
 Every backend gathers the same (episode, start) indices in a repetition, and every backend's
 arrays are checked bit-identical to the numpy gather once before timing (except ``torchrl

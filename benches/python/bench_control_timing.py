@@ -18,7 +18,7 @@ The simulator stamps every output (state) package it sends and every input packa
 (``lifd.sim.timing``): command latency is, for each state package, the delay until the
 next command arrives; a period without a command is a state package that got none; sequence
 echo loss counts sequence numbers (our protocol's ``input_int_register_24``) the controller
-never consumed (ur_rtde sends none: n/a). The issue's targets (issue 4): p99 < 2 ms and max
+never consumed (ur_rtde sends none: n/a). The targets (docs/rtde.md §11.4): p99 < 2 ms and max
 < 6 ms, zero periods without a command, zero sequence-echo loss over 60 s at 125 Hz.
 
 The GIL spinner lives in the process that runs the loop, for both: DP runs its controller in
@@ -30,70 +30,8 @@ without it). Timings depend on the machine and on everything else running on it;
 ``--rt-priority N`` runs our loop thread under SCHED_FIFO at N (``ControlLimits.rt_priority``;
 needs CAP_SYS_NICE or ``ulimit -r``); the baseline runs as Diffusion Policy runs it, without.
 
-Measured 2026-12-17 (18:21 and 18:26 UTC, two runs A / B) on an Intel Xeon @ 2.00GHz, 2 cores,
-shared: load averages 5.2-7.6 (A) and 3.0-4.8 (B) from other jobs (a CI build, training
-processes) on top of the issue's load (GIL spinner + busy process); ``--seconds 60
---sim-rt-priority 70 --rt-priority 80``; simulator at 500 Hz::
-
-                                      dp125 A/B     lifd125 A/B     lifd500 A/B
-    command latency p50 [ms] (sim)   3.03 / 4.00     0.30 / 0.20     0.14 / 0.13
-    command latency p99 [ms] (sim)   7.55 / 8.02     6.49 / 7.24     2.30 / 1.22
-    command latency max [ms] (sim)  73.72 / 17.30   15.90 / 9.96     4.79 / 6.18
-    state packages (periods)         7487 / 7498     7575 / 7541     1832 / 5172
-    periods without a command        4505 / 3942      823 / 100       837 / 1352
-    sequence-echo loss                n/a / n/a       832 / 103       837 / 1353
-    sim output period max [ms]      75.33 / 21.94   24.98 / 21.98    9.56 / 10.32
-    client period p99 [ms]          69.53 / 43.12    8.70 / 8.54     2.64 / 2.53
-    client period max [ms]         151.71 / 158.00  24.97 / 21.98    9.35 / 10.33
-    client deadline misses           2839 / 3393       17 / 7          16 / 27
-
-lifd500 faulted both times ("RTDE stream silent" 8.0 ms after 3.7 s, 6.7 ms after 10.3 s:
-the simulator's own output stalled, max output period ~10 ms = 5 periods); lifd125 ran the
-full 60 s. Without ``--rt-priority`` our loop faulted at once under this load (earlier run).
-The issue's targets are not met here: the periods without a command and the echo losses come
-in pairs with superseded commands (two inputs stamped in one output period), which points at
-the simulator: only its tick thread is SCHED_FIFO, its session reader threads (which stamp
-inputs) run at normal priority and share its GIL (sim output period max 22-25 ms while our
-client period p99 stayed at 8.5-8.7 ms). A quiet machine or a real arm is still to measure.
-
-Measured again 2026-12-17 (23:57 UTC, run C), after the loop learned to catch up missed
-packages along its trajectory and to restore the mode a stream hold interrupted; same options,
-no other jobs (load average 0.2 before, 2.0 after, the issue's own load included)::
-
-                                         dp125       lifd125       lifd500
-    command latency p50 [ms] (sim)        3.48          0.20          0.13
-    command latency p99 [ms] (sim)        7.47          4.50          0.27
-    command latency max [ms] (sim)        8.55          6.83          5.68
-    state packages (periods)              7499          7504         30010
-    periods without a command             3412             0          1374
-    sequence-echo loss                     n/a             0          1379
-    client period p99 [ms]               36.16          8.41          2.53
-    client deadline misses                3594             0            40
-
-At 125 Hz two of the four targets held (no period without a command, no echo loss) and two
-did not (p99 4.5 ms, max 6.8 ms). The late commands came every ~0.25 s, unrelated to the 10 Hz
-policy: they were the simulator's RTDE reader threads (normal priority, stamping each input)
-waiting for a core behind the busy process and the GIL spinner. With ``--rt-priority`` the
-simulator now runs those threads SCHED_FIFO as well (a real controller answers in real time);
-a 20 s lifd125 check then gave p99 0.29 ms, max 0.40 ms. Run D (00:17 UTC, same options)::
-
-                                         dp125       lifd125       lifd500
-    command latency p50 [ms] (sim)        4.05          0.16          0.11
-    command latency p99 [ms] (sim)        7.98          0.33          0.23
-    command latency max [ms] (sim)        8.47          4.85          2.92
-    state packages (periods)              7499          7569         30286
-    periods without a command             3497             1            20
-    sequence-echo loss                     n/a             2            18
-    client period p99 [ms]               36.09          8.63          2.29
-    client deadline misses                3751             2            51
-
-The latency targets hold at 125 Hz (p99 0.33 < 2 ms, max 4.85 < 6 ms); the one period without a
-command and the two lost echoes came with a stall of the simulator's own tick thread (output
-period max 13.3 ms, tick interval max 11.3 ms), so runs C and D together say: zero when the
-simulator keeps its clock, not guaranteed when it does not. Two more runs the same evening:
-E (lifd cases only) lifd125 p99 0.26 ms, max 0.78 ms, 0 periods without a command, 0 echo loss
-(all four targets); F (all cases) lifd125 p99 0.34 ms, max 11.51 ms with an 18.6 ms simulator
-output gap (its tick max 14.3 ms), 0 and 0; dp125 p99 7.71 ms, 3490 periods without a command.
+The runs so far (machines, loads, options and tables) are in docs/experiments.md; the numbers
+depend on the machine and its load, so compare only runs made side by side.
 """
 
 from __future__ import annotations
@@ -522,8 +460,8 @@ def table(
             f"late by more than a period {ticks['late_over_period']:.0f} times"
         )
     lines.append(
-        "targets (issue 4): latency p99 < 2 ms, max < 6 ms, 0 periods without a command, "
-        "0 sequence-echo loss at 125 Hz"
+        "targets (docs/rtde.md §11.4): latency p99 < 2 ms, max < 6 ms, "
+        "0 periods without a command, 0 sequence-echo loss at 125 Hz"
     )
     return "\n".join(lines)
 

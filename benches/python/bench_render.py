@@ -21,40 +21,8 @@ policy view and the seven views at 112 and 224 px, and the bytes per step of a d
 written from the rendered frames (LZ4, training views every 5th step), and prints the cost of
 the smoke, CI and paper-scale UR5e datasets from those numbers.
 
-Measured (defaults, 2026-12-17, on a 2-vCPU Intel Xeon VM without GPU, Mesa llvmpipe through
-EGL, quiet: load average 0.5 at the start), the commit before the tessellation change and after
-it, each run side by side with its own baseline:
-
-==============================  ========  ==================  ==================
-renderer (224 px, 8 images)     workers   before: fps (vs)    after: fps (vs)
-==============================  ========  ==================  ==================
-mujoco defaults                 1         3.74 (1.0x)         4.50 (1.0x)
-mujoco defaults                 2         6.06 (1.0x)         6.78 (1.0x)
-lifd RGBDRenderer               1         9.20 (2.5x)         22.35 (5.0x)
-lifd RGBDRenderer               2         16.77 (2.8x)        39.97 (5.9x)
-CPU ms/frame, defaults / lifd   1         394 / 123 (3.2x)    316 / 50 (6.4x)
-==============================  ========  ==================  ==================
-
-Where the time went: llvmpipe transforms and lights every vertex on the CPU, and the scene's
-floor plane was drawn as a 5 cm grid (14,400 quads per view; its rendering grid is now 1 m, in
-the world model, so both rows gain from that) while MuJoCo's default tessellation gives each
-of the 15 cylinders 28 slices and each box face 16 quads. The 12-gon strays at most 3.4 % of a
-radius from the true surface; the depth-versus-ray-cast tests still hold (median < 1 mm).
-Two workers gave 1.79x the frames of one. Per step in CPU time (after): physics + expert
-30.8 ms, policy view 3.9 ms (112 px) / 7.7 ms (224 px), seven views with depth 26 / 52 ms; a
-store takes 16 kB/step at 112 px and 41 kB/step at 224 px (views every 5th step). Dataset
-costs at one idle core per worker (CPU time x steps):
-
-=======  ======  ======  ==============  ==============  =======
-dataset  demos   steps   min, 1 worker   min, 2 workers  GB
-=======  ======  ======  ==============  ==============  =======
-smoke    8       1036    0.7             0.4             0.02
-CI       40      5180    3.4             1.9             0.08
-paper    200     25900   21.1            11.8            1.06
-=======  ======  ======  ==============  ==============  =======
-
-(smoke and CI: the 4 UR5e families x 2 and x 10 demos at 112 px; paper: 4 x 50 at 224 px; all
-with the 7 views every 5th step.)
+What the tessellation change bought, where the time goes and what the datasets cost, as
+measured side by side on one machine, is in docs/experiments.md.
 
 Run ``python benches/python/bench_render.py`` (``--frames 20`` per configuration, about 2-5 min
 on a loaded 2-core machine); ``--help`` lists the options. The numbers printed depend on the

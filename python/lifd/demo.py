@@ -1,11 +1,15 @@
 """The main job behind ``lifd demo``: demos, the Staged schedule, closed-loop evaluation, a report.
 
-Phases, each a small function writing into its own folder under the run folder ``out``; a
-finished phase records itself in ``out/phases.json`` and is skipped when the same command runs
-again into the same folder (the training stages also resume mid-way from their checkpoints):
+``lifd demo`` trains a small LIFD policy on CPU from scripted-expert demonstrations of one
+simulated task (UR5e: OM, the block in a bowl; MetaWorld: reach) and evaluates it against the
+expert and two trivially bad baselines. It runs in phases, each a small function writing into
+its own folder under the run folder ``out``; a finished phase records itself in
+``out/phases.json`` and is skipped when the same command runs again into the same folder (the
+training stages also resume mid-way from their checkpoints):
 
 1. ``data``: scripted-expert demos of the scale's task(s) (`lifd.data.generate`) in ``demos/``,
-   UR5e ones recorded with the scale's DART noise (``DemoScale.action_noise``);
+   UR5e ones recorded with the scale's DART noise (``DemoScale.action_noise``), so that they
+   show the way back to the expert's path;
 2. ``prepare``: the training store ``train-demos/``: the demos in the network's action coding
    (`lifd.do.actions`; UR5e ``tcp_relative``: the position relative to the current TCP position,
    the proprioception's rotation vector in one hemisphere; MetaWorld's actions are already
@@ -17,208 +21,15 @@ again into the same folder (the training stages also resume mid-way from their c
 5. ``eval``: matched-seed closed-loop rollouts of the trained policy, the scripted expert and
    the trivially bad baselines (`HoldPolicy`, `RandomPolicy`), SCI against the frozen teacher,
    and the policy again under one level of random square occlusion (``eval/``);
-6. ``report``: ``report.md``, ``report.json`` and ``plots/*.png``.
+6. ``report``: ``report.md``, ``report.json`` and ``plots/*.png`` (success, SCI, closest
+   approach to the task objects, per-stage training numbers and wall time per phase).
+
+Scales (``lifd demo --scale``, :data:`SCALES`): ``smoke`` runs every phase on a handful of steps
+to prove the plumbing in minutes and measures nothing; ``default`` is the measured demo whose
+results docs/experiments.md records. :class:`DemoScale` lists what a scale sets.
 
 The model's config records the coding and the demonstrated gripper commands (its gripper output
 snaps to them), so `lifd eval`, `lifd deploy` and `LifdPolicy` act in environment units.
-
-What we measured at the default scale (OM, 60 demos, scene ``plain``, 2 quiet cores, December
-2026): 16.6 min in all (data 1.4, training 10.5 of which Imagine 6.6, evaluation 4.7); the
-trained policy does not succeed closed-loop (0/10; hold 0/10, random 0/10, expert 10/10).
-Ridge probes of the block's grasp position (x/y error, held-out episodes, episode-wise 5-fold;
-the mean predictor errs 4.3/7.8 cm) follow the information down the pipeline:
-
-- scene ``plain`` (fixed lighting, no distractors) is what lets a 60-demo dataset carry it:
-  the anchor view's LST 1.3/1.8 cm (``full``: 2.3/3.8) and the teacher's S* 1.3/2.3 cm
-  (``full``: 3.8/5.1);
-- the flow loses most of it: after 400 steps at lr 1e-3 its field barely used the condition
-  (held-out RF loss at u = 0 with the right / a shuffled condition 1.55 / 1.57) and its
-  samples carried nothing (4.4/7.3 cm). Four (u, X_0) draws per target
-  (``imagine.flow_draws``), lr 3e-3 and 1000 steps make it use the condition (0.93 / 1.35)
-  and its samples carry the block 3.4/4.1 cm;
-- closed loop the policy still misses: on held-out seeds its TCP came no nearer the block than
-  1.8-8 cm and it closed the gripper at the wrong time; on seed 1000 (400 Imagine steps) x was
-  right to 1 mm while y, the policy camera's depth axis, was 6.4 cm off, so it descended
-  beside the block and never closed (the demos close after two still steps at the grasp
-  height, a state the policy never reached).
-
-Unsnapped, a first gripper command of 0.52 (for 0.647) read back as "holding" and made it
-close at once (hence `policy.gripper_levels`).
-
-December 24, on a 2-core AMD EPYC (about five times the earlier machine's speed on this job):
-3.7 min in all (data 0.2, training 2.3 of which Imagine 1.5, evaluation 1.1); lifd 0/10,
-occluded 0/10, hold 0/10, random 1/10 (it knocked the block out of the bowl), expert 10/10.
-What changed and what we measured:
-
-- behaviour cloning itself was the first wall: a policy cloned from the same 60 demos but given
-  the true block, bowl and spot poses instead of an image succeeded on 0/20 episodes. The
-  experts' settling waits repeated one observation with different next actions, and an L1
-  gripper output near the grasp stayed at the median "open" (0.6 at the demos' own grasp steps).
-  The experts now close on arrival and lift once held (`lifd.envs.ur5e.experts`), and the head
-  scores the gripper levels with cross-entropy (`lifd.do.policy`): 13/20 for that privileged
-  policy;
-- the trained policy now closes at the grasp height, but 2-16 cm beside the block: it travels
-  toward the demos' mean grasp point and stops short. Probes at step 10 (x/y cm; mean predictor
-  4.3/7.7): LST 1.1/1.5, Ŝ 2.6/2.6 after 1000 Imagine steps and 0.9/1.5 after 3000 (J = 4,
-  w = 1.5; zero start noise, J = 10 or averaging 8 samples did not help), the Focus features
-  1.4/2.1 after 3000. With 3000 Imagine steps and 8000 policy steps 2/10 succeeded, with 16000
-  policy steps 0/10: within the noise of ten rollouts, so the scale stays as it is;
-- per-feature batch normalisation of vec(Z_t) in the head gave no measurable change (dropped);
-- it is closed-loop drift, not a train/deploy mismatch: fed a training demo's own recorded
-  frames (live renders equal them bit for bit), the deployed policy's commands were within
-  0.1-0.6 cm of the demo's on average with the gripper right on all but one step; run closed
-  loop from the same reset it overshoots by ~0.5 cm per step from the first step on and ends
-  4-18 cm from the block, also on training episodes. Neither 180 demos (Imagine 3000, policy
-  8000 steps: 0/10) nor 1 cm of DART-style position noise while recording (0/10, with 3000 /
-  8000 steps 0/10) changed that. The privileged policy acting on a block position off by a
-  per-episode Gaussian error still succeeded 12/20 at 1 cm and 9/20 at 2 cm, so the Focus
-  features' 1.4/2.1 cm would do: the policy does not learn to use them.
-
-Later on December 24 (same machine) we followed the heading. In the demos the arm travels on a
-straight line from its start to above the block, so the direction of the first step decides the
-grasp; closed loop the policy's first steps point the demos' mean way, and from then on its own
-TCP position (on another demo's line) tells it to continue. `lifd diagnose probe` (ridge probes
-of the block's start position, Euclidean cm at steps 0 / 5 / 10; mean predictor 9.5) shows why:
-the LST carries it (3.8 / 2.7 / 2.0) and the teacher's S* does (3.3 / 1.5 / 1.5), but Ŝ does not
-(7.1 / 7.3 / 4.7) until the arm stands above the block, and the Focus features follow Ŝ
-(7.4 / 7.2 / 5.0). Offline (a run with ``view_every`` 1, so S* exists at every step), a Do head
-fed S* instead of Ŝ did no better than one fed nothing (held-out heading error over steps 0-8:
-0.54 vs 0.57 cm per step through slots, 0.58 with
-vec(S*) as it comes) until each feature was standardised with the training set's statistics
-(vec(S*): 0.21; the LST: 0.26; Ŝ: 0.50). So two links are weak: Imagine at the start of an
-episode, and the slots (standardised slot features of S*: 0.49; with the evaluation noise also
-in training: 0.40). What did not move the closed-loop miss (~8 cm mean closest approach, 0/10):
-the policy trained on S* through the slots and run with the teacher fed the seven rendered
-views; masking the arm's position out of the proprioception; fixed slot noise; zero start noise;
-DART noise with a reactive expert; a larger arm start jitter; S* targets at every step;
-``imagine.position_scale`` 10; an auxiliary block-position head with the policy reading only it;
-the Do head on standardised vec(S*), run with the teacher fed the rendered views (0/10, with
-some runs leaving the workspace). What a state-based Do head makes of the same 60 demos, on the
-same ten evaluation episodes: given the true block xy alone, 0/10 (closest approach 2.1 cm);
-given block xy, block yaw, bowl xy and place xy, 5/10 (1.1 cm); given those eight numbers as a
-ridge regression reads them off the first frame's LST, 1/10 (2.7 cm). With 180 demos: true
-numbers 7/10, LST-read numbers **5/10** (random 1/10), while the trained LIFD policy stayed at
-0/10 (closest approach 7.9 cm) and the probe of Ŝ at step 0 at 7.2 cm (LST 1.8, S* 1.9; mean
-predictor 8.9). So at 180 demos the view carries enough to act on; what Imagine makes of it at
-the start of an episode is what the policy lacks.
-
-December 24, later (same machine), the scale of the tokens. The LST and the teacher's tokens are
-a large per-token pattern shared by every scene plus a small part that says where things are;
-Imagine and Focus now standardise each element with training statistics
-(`lifd.imagine.model.Imagine.set_condition_statistics`,
-`lifd.focus.slots.SceneReadout.set_scene_statistics`). With 180 demos, probes of Ŝ at steps
-0 / 5 / 10 (Euclidean cm, mean predictor 8.9) went from 7.2 / 6.7 / 5.1 to 7.0 / 4.6 / 2.5, and
-with 3000 Imagine steps to 4.4 / 3.2 / 1.7; the closed-loop mean closest approach from 7.9 cm to
-5.3 (Focus standardised) and 3.7 (both), with still 0/10 (a 6000-step policy 1/10, like
-random). At the default scale: 0/10, closest approach 8.5 -> 7.4 cm. A rollout traced step by
-step (seed 1987618221): x right to a millimetre, y (the policy camera's depth axis) 3.3 cm off,
-so the jaws came down on the bowl's near wall 2 cm above the grasp height and the policy waited
-there (it closes only at the grasp height); under another noise seed y was 1.8 cm off and it
-grasped, carried and placed the block. Per-axis probes at step 15 (x / y cm, 180 demos, 3000 Imagine
-steps): LST 0.35 / 1.0, S* 0.42 / 0.58, Ŝ 0.89 / 1.2, Focus features 1.5 / 2.6 (8 slots:
-1.3 / 2.0): the slots are now the link that loses the block's depth. The policy also overfits
-(6000 steps: normalised training L1 0.24, held-out 1.12; 2000 steps: held-out 1.21). What did
-not lift the closed loop off 0-1/10 (10 rollouts each): 360 demos (held-out L1 1.06, closest
-approach 4.1 cm; 25 min while sharing the two cores with other runs), 6000 policy steps,
-hidden layers of 512, weight decay 0.1 or 1, the evaluation's fixed slot noise in training, 8
-or 16 slots, four Imagine draws per frame to train on, J = 1 or w = 0 at run time, masking the
-arm's position out of the proprioception, and absolute action coding with the position masked.
-Per-element scaling of the flow's targets (instead of one scalar) changed nothing measurable.
-An auxiliary linear reconstruction of the standardised Ŝ from vec(Z_t) (weight 1; not the
-paper's, whose slots learn from the policy loss alone) kept more of the block in the slots
-(Focus at step 15: 1.0 / 1.6 cm) and still 0/10 with held-out L1 1.20: the Do head, not only
-its input, is what fails to generalise from these demos. Neither did an auxiliary head on the
-last hidden layer predicting the next five positions relative to the current TCP (action
-chunks as an auxiliary target), nor a 16-wide linear bottleneck in front of the head (0/10
-each). Over the ten evaluation episodes the TCP's offset from the block at its closest
-approach is not a bias: -7 to +8 cm in x, -5.5 to +4.8 cm in y, about what a linear readout of
-the Focus features achieves; a grasp needs about 1 cm, which the LST (0.45 / 1.0 cm at step 10)
-and the teacher (0.4 / 0.6) carry and the completion and the slots at this scale do not pass on.
-With 8000 Imagine steps (180 demos) the completion nearly does (Ŝ at step 10: 0.73 / 1.01 cm,
-at step 0: 2.3 / 2.3) while the Focus features stay at 1.6 / 2.2 and the policy at 0/10
-(closest approach 6.4 cm): the slots and the head are the links left.
-
-December 24, evening (same machine), two changes that made the policy succeed at all:
-
-- the expert put the block down at a spot drawn at random around the bowl
-  (`lifd.envs.ur5e.sampling`), a direction no observation shows. A rollout traced after a good
-  grasp lifted and then crept 0.2-0.3 cm per step in no clear direction until the step limit:
-  the head's L1 answer to "where to" was the median of every direction. The expert now puts it
-  down at a fixed offset from the bowl (``OM_PLACE_OFFSET``); the privileged policies above,
-  which got the put-down spot among their eight numbers, never met this;
-- action chunks (``policy.chunk`` 8, `lifd.do.policy`): the head predicts each step's action
-  and the next seven, and the policy executes the mean of every prediction made for the
-  current step (ACT's temporal ensembling). Closest approach (10 matched rollouts, 60 demos):
-  7.4 -> 4.9 cm with the old put-down spot, 7.8 -> 6.8 cm with the new one; chunks of 16:
-  6.6 cm.
-
-Measured with both (10 matched rollouts; random 1/10, expert 10/10): 60 demos 1/10 (closest
-approach 6.8 cm; the one success took 88 of 90 steps, lifting 0.1-0.3 cm per step where the
-expert lifts 1 cm); 180 demos 3/10 (3.7 cm, 9.5 min with other work on the cores), the same
-three episodes with fixed slot noise in training (3.5 cm), 4000 policy steps (3.3 cm) or
-3000 Imagine steps (three others, 3.3 cm); with an auxiliary linear reconstruction of the
-standardised Ŝ from vec(Z_t) 4/10. The failures are the same episodes across those variants,
-the jaws 2-3 cm off the block in x and y, landing on its top edge or the bowl's wall: a bias
-of the features of that scene, not noise of the rollout. 360 demos: 2/10 (4.7 cm, 14 min).
-
-So the default scale is now 180 demos with 20 evaluation episodes (4 seeds x 5): 7.6 min in
-all on a quiet machine (data 0.7, teacher 1.4, Imagine 1.8, policy 0.7, evaluation 2.8);
-lifd 5/20 (25 ± 5 %, closest approach 4.6 cm), under 30 % occlusion 0/20 (13.5 cm), random
-1/20, hold 0/20, expert 20/20. On the same model, 20 episodes: ``ensemble_decay`` 0.3
-instead of 0.01 4/20; 16 slots (policy stage retrained) 3/20. With the slots' auxiliary
-reconstruction loss (``focus.reconstruction_weight`` 1, now the default; ours): 6/20 (30 ± 6 %,
-4.2 cm; the five episodes and one more), occluded 0/20. The report's bar (30 points above the
-best trivial baseline) is not met.
-
-December 24-25 (same machine). The failures sat where the block is nearest the arm (block x >
--51 cm: 0/6), and a traced one showed why: the first steps went the demos' mean way in x
-(-0.2 cm per step where the expert went +0.2), the arm hovered 2 cm off and came down on the
-bowl's wall, with no lateral correction, because no demo ever shows one. Three changes:
-
-- the policy camera stands 0.74 m from the workspace, 42 degrees down (was the 1.17 m, 31
-  degree ring of the training views; `lifd.envs.ur5e.world.FRONT_RADIUS`), so the workspace
-  fills the image. Probes at step 0 (Euclidean cm): LST 1.8 -> 1.2, Ŝ 4.9 -> 2.8, Focus
-  4.1 -> 2.2; closest approach 4.2 -> 3.5 cm, success unchanged (6/20, other episodes; the
-  x > -51 ones still 0/6). 3000 Imagine steps on top: 5/20. J = 16 or w = 1 at probe time:
-  no better;
-- occluded copies (``train.occluded_copies`` 1, `lifd.train.cache.build_frames`; ours): each
-  demo also enters Imagine and the policy with its images under a random gray square of
-  U(0, 0.6) per step, toward the unmasked teacher's targets. 8/20 clean, and under 30 %
-  occlusion 1/20 with the closest approach 4.0 cm (was 11-15);
-- DART-style demos (``action_noise``, `lifd.data.generate.record_episode`): while the expert
-  travels, the position sent is perturbed and the expert plans on from there, so the demos
-  show the way back. With the copies, sigma 1 cm: 6/20 clean, 5/20 under 30 % occlusion
-  (3.7 cm); sigma 2 cm (now the default): 9/20 clean (45 ± 17 %, 2.9 cm), **7/20 under 30 %
-  occlusion** (35 ± 15 %, 2.9 cm); random 2/20, hold 0/20, expert 20/20.
-
-Clean success on 60 matched episodes (12 seeds x 5, the demo's 20 first; `lifd eval`): copies
-alone 25/60 (41.7 ± 6.7 %), with 1 cm DART 22/60 (36.7 ± 4.8 %), with 2 cm 21/60
-(35.0 ± 7.0 %; random 3/60): the same within their errors, about 37 %, so the demo's 20
-episodes read high for the default. DART's gain is under occlusion, so the default has both.
-The demos with 2 cm noise are longer (57 steps on average, 47 without), and the copies double
-the frames Imagine and the policy train on: 10.6 min in all on a quiet machine (data 1.1,
-teacher 2.6, Imagine 2.5, policy 1.5, evaluation 2.8). Probes of the default model at step 0 /
-5 / 10 (Euclidean cm; mean predictor 8.9): LST 1.2 / 1.5 / 1.6, S* 1.7 / 2.3 / 2.3, Ŝ 3.6 /
-3.6 / 2.8, Focus 2.9 / 2.6 / 2.3 (coarser than without copies and noise, where Ŝ was 2.8 /
-2.5 / 1.8, yet it succeeds more). A traced miss (seed 866323917): the jaws came down 1.3-2 cm
-beside the block in x onto the bowl's wall, 3.8 cm above the grasp height, closed, lifted,
-opened and tried again, three times, each time a little off; the policy now corrects
-sideways on the way down (0.8 cm at the first landing), which no demo showed before DART.
-
-December 25 (same machine, same model; only acting changes). Temporal ensembling weighed the
-8 predictions made for a step nearly alike (``policy.ensemble_decay`` 0.01), so a correction
-reached the arm averaged with seven older predictions. On the demo's 20 episodes, clean /
-under 30 % occlusion: decay 0.01 9 / 7, 0.3 9 / 10, 1 11 / 12, 3 7 / 11. On 60 matched
-episodes (`lifd eval`, 12 seeds x 5): decay 1 25/60 clean (41.7 ± 8.3 %) and 27/60 occluded
-(45 %), against 21/60 and 20/60 with 0.01; the closest approach 2.7 cm. Decay 1 (weights 1,
-0.37, 0.14, ...) is now the default. The guidance weight the scenes were trained with matters:
-acting with w = 0 instead of 1.5 gave 1/20 and 0/20, w = 3 7/20 and 9/20. 300 demos instead
-of 180 (decay 0.01): 6/20 and 7/20, no gain. E's LoRA adapters are folded into its weights
-for acting now (``LifdModel.merge_adapters``): the same 9/20 and 7/20 on the old default,
-the encoder 35 % faster per image. The default run (quiet machine, 10.2 min: data 1.0, teacher
-2.4, Imagine 2.6, policy 1.4, evaluation 2.6): lifd 11/20 (55 ± 21 %, 2.4 cm), under 30 %
-occlusion 12/20 (60 ± 22 %, 2.3 cm), random 2/20, hold 0/20, expert 20/20; the same episodes
-as the fork above (training is deterministic).
 """
 
 from __future__ import annotations
@@ -271,7 +82,7 @@ class DemoScale:
         scene_steps: J of the scenes the policy trains on and acts with.
         seeds: evaluation seeds S.
         rollouts: rollouts N per task and seed.
-        max_steps: rollout step limit (UR5e; the expert's OM demos take 45-54 steps).
+        max_steps: rollout step limit (UR5e: well above the expert's OM demo length).
         occlusion: the occluded fraction of the policy image in the occlusion arm.
         view_every: training views every k-th demo step.
         imagine_lr: peak learning rate of stage 3 (the other stages keep ``train.lr``): the

@@ -153,7 +153,7 @@ def test_expert_moves_the_arm_and_episodes_are_recorded_and_judged(expert_run):
         assert gripper.min() < 0.5 < gripper.max()  # it closed on the block over register 40
     # The summary's rate is the episodes' own judgement. Not asserted here: that the mirrored
     # expert solves both. In the full robot tier on a quiet machine it once ran out of its 300
-    # steps after grasping (December 2026); the slow deploy-vs-eval test compares the rates.
+    # steps after grasping; the slow deploy-vs-eval test compares the rates.
     per_episode = [bool(e["success"]) for e in summary["per_episode"]]
     assert summary["success"]["mean"] == pytest.approx(sum(per_episode) / len(per_episode))
     assert summary["scheduling"]["steps"] == sum(len(ep["action"]) for ep in store)

@@ -18,7 +18,7 @@ converts both ways, so a trained checkpoint carries its coding in its config and
 Gripper levels: when ``gripper_levels`` is not empty, the last action component is snapped to
 the nearest of them (the scripted experts only open or close; a gripper half-way is a state the
 demos never show, and a policy that reads the gripper's opening in its proprioception takes it
-for "holding": we measured an unsnapped first command of 0.52 for 0.647 make it close at once).
+for "holding" and closes at once; docs/experiments.md).
 """
 
 from __future__ import annotations

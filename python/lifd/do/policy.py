@@ -23,10 +23,8 @@ Our readings, where the paper leaves room:
   level, and the action takes the best-scored level. Eq. 8's L1 stays on the continuous
   components; the smoothness term covers them only. Why: L1 regression fits the median of the
   demonstrated commands near a state, and a grasp is one "close" step after a run of "open"
-  steps that differ from it by a centimetre of height, so the median never flips. Measured on
-  OM with the true object poses as the policy's input (60 demos, December 2026): the L1 head's
-  gripper output at the demos' own grasp steps stayed at 0.6 (open is 0.647) and 0/20 episodes
-  succeeded; with the cross-entropy head, 13/20 did.
+  steps that differ from it by a centimetre of height, so the median never flips (measured in
+  docs/experiments.md).
 - Action chunks (``policy.chunk`` = C > 1; ours, after ACT and Diffusion Policy, which predict
   several future actions per observation): the last layer outputs C actions, the step's own
   and the next C - 1, each coded against the step's own proprioception (with ``tcp_relative``:

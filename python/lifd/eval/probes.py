@@ -24,11 +24,7 @@ Labels come from the simulator: each episode is reset again from its stored seed
 family's task bodies (`lifd.envs.ur5e.world.TaskWorld.task_bodies`) are read before the first
 step. UR5e stores only.
 
-What we measured with it (the default ``lifd demo`` run: OM, 60 demos, Imagine 1000 steps,
-December 2026; Euclidean error in cm at steps 0 / 5 / 10): mean predictor 9.5; LST 3.8 / 2.7 /
-2.0; ``S*`` 3.3 / 1.5 / 1.5; ``Ŝ`` 7.1 / 7.3 / 4.7; Focus 7.4 / 7.2 / 5.0. The completed scene
-lost most of what the view and the teacher carried, and regained some only once the arm stood
-above the block (the arm's position then tells where the block is).
+What it has shown on the demo's runs is in docs/experiments.md.
 """
 
 from __future__ import annotations

@@ -113,11 +113,8 @@ class SceneReadout(nn.Module):
     identity until set). Why (ours; the paper is silent): the teacher's tokens are a large
     per-token pattern that every scene shares plus a small part that differs between scenes
     (the block's place among it), so raw tokens hand the slots and the MLP a near-constant
-    input. Measured on OM (December 2026): with 60 demos, the held-out heading error of a Do
-    head over steps 0-8 was 0.58 cm per step on ``vec(S*)`` as it comes (0.57 with no scene at
-    all) and 0.21 with every element standardised; with 180 demos, this standardisation in front
-    of the slots brought the closed-loop policy's mean closest approach to the block from 7.9 to
-    5.3 cm (still no success in 10 rollouts). Stage 4 sets the statistics from the cached
+    input; standardised, the part that differs is what they see (the measurements are in
+    docs/experiments.md). Stage 4 sets the statistics from the cached
     training scenes; the Joint schedule, whose teacher moves while it trains, leaves them at
     the identity.
 

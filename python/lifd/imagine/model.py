@@ -33,19 +33,16 @@ paper draws (its Table II: FiLM-only SCI 0.62 against 0.14) could not appear.
 Target scaling (ours; the paper is silent): the flow runs on ``(S* - mu) / sigma`` with ``mu``
 the (M, d) mean of the training targets and ``sigma`` one scalar, their spread around it
 (:meth:`Imagine.set_target_statistics`; identity until set), and ``sample`` maps back. The
-teacher's tokens differ between scenes by far less than the unit noise the flow starts from
-(measured on the demo's OM data: 0.16 per channel), so unscaled, a few hundred CPU steps
-left the samples' noise three times larger than the scene signal and the policy saw noise.
+teacher's tokens differ between scenes by far less than the unit noise the flow starts from,
+so unscaled, a short training leaves the samples' noise larger than the scene signal and the
+policy sees noise (docs/experiments.md).
 
 Condition standardisation (ours; the paper is silent): :meth:`Imagine.step` standardises the LST
 element by element with training statistics, ``(T_t - mu_T) / sigma_T`` (both (N, d);
 :meth:`Imagine.set_condition_statistics`, identity until set), before memory and fusion read it.
 The LST are a large per-token pattern every frame shares plus a small part that says where
-things are, and a linear probe reads the block's place only after this standardisation. Measured
-on OM (180 demos, 1000 Imagine steps, December 2026), ridge probes of the task objects' start
-positions from ``Ŝ_t`` at episode steps 5 / 10 (Euclidean cm; the mean predictor errs 8.9):
-6.7 / 5.1 before, 4.6 / 2.5 with it (J = 4, w = 1.5), and the closed-loop policy's mean
-closest approach to the block fell from 5.3 to 3.7 cm.
+things are; unstandardised, that small part drowns in the shared pattern, and linear probes
+of ``Ŝ_t`` read the objects' places far better with it (docs/experiments.md).
 """
 
 from __future__ import annotations

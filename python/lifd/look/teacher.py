@@ -17,10 +17,8 @@ Our readings, where the paper leaves room (docs/design.md §2):
   ``key_position_scale``). VGGT-style tokens carry position only through RoPE inside the encoder,
   so without it a query's attention over the K x N view tokens starts close to uniform and its
   output is a global average in which one object's few patches vanish under the whole image's
-  lighting. We measured this on the demo's OM data (60 demos, tiny preset): a ridge probe of the
-  block's position from S* was no better than predicting the mean (x/y error 5.0/9.0 cm vs
-  4.2/7.8 cm), from the anchor view's LST 2.4/3.8 cm; with the key code (scale 10) 3.3/4.0 cm
-  after 300 teacher steps, 3.8/4.7 cm after the demo's 150.
+  lighting; without the code, probes of S* found no more of the block's position than the mean
+  (docs/experiments.md).
   Values stay position-free, so the tokens' content is the views' content.
 - ``D`` is the mean over the M token pairs of ``1 - cos``; the loss is
   ``D(h(S_online(C_A)), sg S_target(C_B)) + D(h(S_online(C_B)), sg S_target(C_A))``.

@@ -16,10 +16,8 @@ the arm follows smooth ramps:
 No primitive waits in place around the gripper: a policy that learns from these demos sees one
 observation per step, and a wait repeats one observation with different next actions (stay,
 then close; stay, then lift), an ambiguity a per-step policy resolves toward the majority,
-i.e. by not moving on. Measured on OM with a policy cloned from 60 demos and given the true
-object poses (December 2026, 10 training and 10 held-out seeds): 8/20 successes with the old
-settling waits (two steps before closing, five while closing, one after the lift), 13/20
-without. The family plans keep their two-step waits between sub-tasks (off the OM path).
+i.e. by not moving on (docs/experiments.md has what the waits cost). The family plans keep
+their two-step waits between sub-tasks (off the OM path).
 
 The family plans are reactive: before each sub-task they look at the task's progress
 (`lifd.envs.ur5e.tasks.TaskWorld.status`) and the object poses, so a failed placement is
@@ -30,11 +28,9 @@ they started in the asked order; HTR lifts the occluder by its sides, sets it on
 variation's free spot, then picks up the target and holds it; LR carries the green block onto
 the red one, aligned with it.
 
-Measured with `evaluate_expert` over reset seeds 0-49 (default scene config, 10 Hz): OM 50/50
-(56 steps on average), SA 50/50 (293 steps), HTR 50/50 (106 steps), LR 50/50 (63 steps).
-Re-measured after the gripper action became a [0, 1] opening, seeds 0-9: 10/10 on every family
-(55, 294, 105 and 61 steps on average). Without the settling waits (December 2026): OM 50/50
-(49 steps), SA 25/25 over seeds 0-24 (257), HTR 50/50 (89), LR 50/50 (54).
+`evaluate_expert` measures how often each family's expert succeeds over a range of reset seeds
+(each expert must succeed at least 90 % of the time over 50 seeds; docs/experiments.md has the
+counts).
 
 Example::
 

@@ -246,7 +246,7 @@ def _sample_om(rng: np.random.Generator, free: _Free, camera_pos: Sequence[float
     # The put-down spot is where the policy can tell from what it sees: a fixed offset from the
     # bowl (OM_PLACE_OFFSET). A spot drawn at random around the bowl told the expert a direction
     # the camera never shows, and a policy cloned from such demos averaged the directions to a
-    # standstill after the grasp (traced, December 2026). Distractors are drawn after it and
+    # standstill after the grasp (docs/experiments.md). Distractors are drawn after it and
     # keep clear of it.
     place_xy = (bowl_xy[0] + OM_PLACE_OFFSET[0], bowl_xy[1] + OM_PLACE_OFFSET[1])
     free.add(place_xy, 0.05)
