@@ -16,6 +16,7 @@ import struct
 import subprocess
 import sys
 import textwrap
+import zlib
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -87,10 +88,32 @@ def same_bytes(got: np.ndarray, want: np.ndarray) -> bool:
     return got.dtype == want.dtype and got.shape == want.shape and got.tobytes() == want.tobytes()
 
 
+def footer_bytes(data: bytes) -> int:
+    """Bytes of the episode footers in a segment: intact commit frames (b"LFDR", length,
+    payload, CRC-32), found by their magic."""
+    total, at = 0, data.find(b"LFDR")
+    while at >= 0:
+        n = struct.unpack_from("<I", data, at + 4)[0] if at + 8 <= len(data) else -1
+        end = at + 8 + n + 4
+        if n >= 0 and end <= len(data):
+            (crc,) = struct.unpack_from("<I", data, at + 8 + n)
+            if zlib.crc32(data[at + 8 : at + 8 + n]) == crc:
+                total += end - at
+                at = data.find(b"LFDR", end)
+                continue
+        at = data.find(b"LFDR", at + 1)
+    return total
+
+
 def file_sizes(path: Path | str) -> dict[str, int]:
-    """Sizes of the segment files and the commit log of a store."""
+    """Sizes of the segment files (their episodes' bytes, without the footers that copy each
+    commit record) and the commit log of a store."""
     p = Path(path)
-    return {f.name: f.stat().st_size for f in sorted(p.iterdir()) if f.suffix in (".seg", ".log")}
+    return {
+        f.name: f.stat().st_size - (footer_bytes(f.read_bytes()) if f.suffix == ".seg" else 0)
+        for f in sorted(p.iterdir())
+        if f.suffix in (".seg", ".log")
+    }
 
 
 def step_bytes(field: Field) -> int:
@@ -205,7 +228,7 @@ def test_each_dtype_and_shape_round_trips(
     assert got.shape == (6, *shape)
     assert got.dtype == field.numpy_dtype
     assert same_bytes(got, data["v"])
-    assert (tmp_path / "s" / "v.seg").stat().st_size == 6 * step_bytes(field)
+    assert file_sizes(tmp_path / "s")["v.seg"] == 6 * step_bytes(field)
 
 
 @pytest.mark.parametrize("dtype", ["f16", "f32", "f64"])
@@ -1262,7 +1285,7 @@ def test_open_refuses_a_damaged_or_newer_schema(tmp_path: Path) -> None:
     with pytest.raises(SchemaMismatchError, match="version 3"):
         EpisodeStore.open(path)
     schema_file.write_text(text[: len(text) // 2])
-    with pytest.raises(StoreIOError, match="schema is not valid"):
+    with pytest.raises(CorruptDataError, match=r"schema\.json: the schema is not valid"):
         EpisodeStore.open(path)
     schema_file.write_text(text)
     assert len(EpisodeStore.open(path, fields=BAD_FIELDS)) == 1
@@ -1374,7 +1397,7 @@ def test_longest_field_name_is_accepted(tmp_path: Path) -> None:
     name = "x" * 64
     with EpisodeStore.create(tmp_path / "s", [Field(name, "u8")]) as store:
         write_episode(store, {name: np.arange(3, dtype=np.uint8)})
-    assert (tmp_path / "s" / f"{name}.seg").stat().st_size == 3
+    assert file_sizes(tmp_path / "s")[f"{name}.seg"] == 3
 
 
 def test_a_read_only_store_refuses_writes(tmp_path: Path) -> None:
@@ -1502,6 +1525,11 @@ CORRUPT_FIELDS = (Field("x", "f32", (3,)), Field("y", "i64"))
 CORRUPT_LENGTHS = (4, 6, 5)
 
 
+def y_offset(path: Path, episode: int) -> int:
+    """Where episode ``episode`` of field y starts in y.seg (footers lie between episodes)."""
+    return EpisodeStore.open(path)._core.extent(episode, 1)[1]
+
+
 def corrupt_store(path: Path) -> list[dict[str, np.ndarray]]:
     eps = [make_episode(CORRUPT_FIELDS, n, seed=40 + i) for i, n in enumerate(CORRUPT_LENGTHS)]
     with EpisodeStore.create(path, CORRUPT_FIELDS) as store:
@@ -1515,8 +1543,8 @@ def corrupt_store(path: Path) -> list[dict[str, np.ndarray]]:
 def test_a_flipped_segment_byte_names_episode_and_field(tmp_path: Path) -> None:
     path = tmp_path / "s"
     eps = corrupt_store(path)
-    # Episode 1 of y starts after episode 0's 4 steps of 8 bytes.
-    flip_byte(path / "y.seg", 4 * 8 + 3, 0x10)
+    # Byte 3 of episode 1 of y.
+    flip_byte(path / "y.seg", y_offset(path, 1) + 3, 0x10)
     reader = EpisodeStore.open(path)
     with pytest.raises(CorruptDataError, match=r'episode 1, field "y": checksum mismatch'):
         reader.verify()
@@ -1529,9 +1557,17 @@ def test_a_flipped_segment_byte_names_episode_and_field(tmp_path: Path) -> None:
     for i in (0, 2):
         for f in CORRUPT_FIELDS:
             assert same_bytes(reader.episode(i)[f.name], eps[i][f.name])
-    # The intact field of the damaged episode still reads back, the damaged one differs.
+    # The intact field of the damaged episode still reads back; no read path hands out the
+    # damaged one, each names the episode, field and step.
     assert same_bytes(reader.episode(1)["x"], eps[1]["x"])
-    assert not same_bytes(reader.episode(1)["y"], eps[1]["y"])
+    for read in (
+        lambda: reader.episode(1)["y"],
+        lambda: reader.read(1, "y", 0, 1),
+        lambda: reader.gather_windows([1], [0], 2, ["y"]),
+        lambda: reader.sample_windows(64, 6, ["y"], seed=0),
+    ):
+        with pytest.raises(CorruptDataError, match=r'episode 1, field "y".*step'):
+            read()
     w = reader.gather_windows([0, 2], [0, 1], 4)
     np.testing.assert_array_equal(w.data["y"][0], eps[0]["y"])
     np.testing.assert_array_equal(w.data["y"][1], eps[2]["y"][1:5])
@@ -1558,7 +1594,7 @@ def test_a_truncated_segment_is_reported(tmp_path: Path) -> None:
     path = tmp_path / "s"
     eps = corrupt_store(path)
     # Cut y into episode 2 (which starts at (4 + 6) * 8 bytes).
-    os.truncate(path / "y.seg", (4 + 6) * 8 + 8)
+    os.truncate(path / "y.seg", y_offset(path, 2) + 8)
     reader = EpisodeStore.open(path)
     with pytest.raises(CorruptDataError, match=r'episode 2, field "y".*truncated'):
         reader.verify()
@@ -1570,7 +1606,7 @@ def test_a_truncated_segment_is_reported(tmp_path: Path) -> None:
         for f in CORRUPT_FIELDS:
             assert same_bytes(reader.episode(i)[f.name], eps[i][f.name])
     assert same_bytes(reader.episode(2)["x"], eps[2]["x"])
-    with pytest.raises(StoreIOError, match=r"y\.seg"):
+    with pytest.raises(CorruptDataError, match=r'episode 2, field "y".*truncated'):
         reader.gather_windows([2], [0], 5, ["y"])
 
 
@@ -1578,15 +1614,15 @@ def test_reading_a_truncated_episode_raises_a_store_error(tmp_path: Path) -> Non
     """The memory-mapped read of an extent past the end of its segment is a lifd error."""
     path = tmp_path / "s"
     corrupt_store(path)
-    os.truncate(path / "y.seg", (4 + 6) * 8 + 8)
+    os.truncate(path / "y.seg", y_offset(path, 2) + 8)
     reader = EpisodeStore.open(path)
     with pytest.raises(StoreError, match="y"):
         reader.episode(2)["y"]
 
 
-def test_a_flipped_byte_in_the_last_commit_hides_it_and_blocks_writers(tmp_path: Path) -> None:
+def test_a_flipped_byte_in_the_last_commit_is_refused_and_repaired(tmp_path: Path) -> None:
     path = tmp_path / "s"
-    corrupt_store(path)
+    eps = corrupt_store(path)
     frames = log_frames(path)
     assert len(frames) == 3
     last_at, last_len = frames[-1]
@@ -1594,22 +1630,24 @@ def test_a_flipped_byte_in_the_last_commit_hides_it_and_blocks_writers(tmp_path:
     assert len(old_reader) == 3
     flip_byte(path / "commits.log", last_at + 8 + last_len // 2)
 
-    reader = EpisodeStore.open(path)
-    assert len(reader) == 2
-    np.testing.assert_array_equal(reader.lengths, [4, 6])
-    reader.verify()
-    with pytest.raises(InvalidInputError, match="out of range"):
-        reader.episode(2)
+    # A whole record that fails its checks is damage, not an interrupted append: neither a
+    # reader (which would show one episode fewer) nor a writer (which would cut it) opens the
+    # store, and nothing on disk changes.
+    before = file_sizes(path)
+    for writable in (False, True):
+        with pytest.raises(CorruptDataError, match=r"commits\.log.*lifd data repair"):
+            EpisodeStore.open(path, writable=writable)
+    assert file_sizes(path) == before
     del old_reader
     gc.collect()
-
-    # A whole record that fails its checks is damage, not an interrupted append: a writer
-    # refuses to cut it (that would delete a committed episode) and nothing on disk changes.
-    before = file_sizes(path)
-    with pytest.raises(CorruptDataError, match=r"commits\.log.*damaged record"):
-        EpisodeStore.open(path, writable=True)
-    assert file_sizes(path) == before
-    assert len(EpisodeStore.open(path)) == 2
+    report = EpisodeStore.repair(path)
+    assert (report.episodes, report.from_log, report.from_footers) == (3, 2, 1)
+    reader = EpisodeStore.open(path)
+    np.testing.assert_array_equal(reader.lengths, CORRUPT_LENGTHS)
+    reader.verify()
+    for i, e in enumerate(eps):
+        assert reader.meta(i) == {"i": i}
+        assert same_bytes(reader.episode(i)["y"], e["y"])
 
 
 @pytest.mark.parametrize(

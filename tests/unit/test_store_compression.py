@@ -156,7 +156,8 @@ def test_compression_shrinks_smooth_frames_and_stores_noise_raw(tmp_path: Path) 
         store.extend({"smooth": smooth, "noise": noise, "plain": smooth})
         store.end_episode()
         raw = n * H * W * 3
-        size = {f.name: (tmp_path / "s" / f"{f.name}.seg").stat().st_size for f in fields}
+        # Bytes of the episode in each segment (one segment also holds its footer after them).
+        size = {f.name: store._core.extent(0, k)[2] for k, f in enumerate(fields)}
         assert size["plain"] == raw
         assert size["smooth"] < raw / 2, size
         assert size["noise"] == raw, "an incompressible step is kept as it is"

@@ -1,4 +1,4 @@
-"""``lifd data generate``: scripted-expert demos of a suite's tasks into a demo store."""
+"""``lifd data generate``: scripted-expert demos into a demo store; ``lifd data repair``."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from lifd.errors import ConfigError
 
 
 def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action is private
-    """Registers ``lifd data`` and its ``generate`` action."""
-    parser = sub.add_parser("data", help="demo datasets (generate)")
+    """Registers ``lifd data`` and its ``generate`` and ``repair`` actions."""
+    parser = sub.add_parser("data", help="demo datasets (generate, repair)")
     actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
     gen = actions.add_parser(
         "generate",
@@ -63,6 +63,43 @@ def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action i
     gen.add_argument("--out", default="runs/demos", help="the store (default runs/demos)")
     gen.add_argument("--quiet", action="store_true", help="no progress bar")
     gen.set_defaults(run=run)
+    rep = actions.add_parser(
+        "repair",
+        help="rebuild a damaged store's commit log from its segments (deletes nothing)",
+        description=(
+            "Rebuild the commit log of an episode store that refuses to open because its log "
+            "is damaged: every episode whose record survives in the old log or in the footer "
+            "its segment carries, and whose bytes match their checksums, is listed again. The "
+            "old log is kept as commits.log.damaged-<n>, bytes past the last proven episode are "
+            "copied to repair-<n>.tails/, and the report is written to repair-<n>.json."
+        ),
+    )
+    rep.add_argument("store", metavar="STORE", help="the store's directory")
+    rep.set_defaults(run=run_repair)
+
+
+def run_repair(args: argparse.Namespace) -> int:
+    """Executes ``lifd data repair STORE``; 1 when some found record could not be proven."""
+    from lifd.data.store import EpisodeStore
+
+    report = EpisodeStore.repair(args.store)
+    if not report.changed:
+        print(f"{report.store}: the commit log lists all {report.episodes} episodes; nothing to do")
+        return 0
+    print(
+        f"{report.store}: rebuilt the commit log with {report.episodes} episodes "
+        f"({report.from_log} from the old log, {report.from_footers} from segment footers; "
+        f"the old log began with {report.log_records_before} intact records)"
+    )
+    print(f"  the damaged log is kept as {report.damaged_log}; report: {report.report}")
+    for t in report.tails:
+        print(
+            f"  {t['bytes']} bytes of {t['field']}.seg past the last proven episode (from byte "
+            f"{t['offset']}) copied to {t['saved_to']}; the next writer cuts them from the segment"
+        )
+    for why in report.excluded:
+        print(f"  not proven: {why}", file=sys.stderr)
+    return 1 if report.excluded else 0
 
 
 def _names(text: str) -> tuple[str, ...]:

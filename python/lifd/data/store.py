@@ -7,6 +7,13 @@ sampling run in Rust (``lifd._core.EpisodeStore``); this module checks names, dt
 and hands out numpy arrays (memory-mapped, without copies, for whole episodes of uncompressed
 fields).
 
+Every read returns only checked bytes: each step of a compressed field, and each block of steps
+of an uncompressed one, carries a CRC-32 that :meth:`EpisodeStore.read`, the window gathers and
+the datasets check, raising :class:`~lifd.errors.CorruptDataError` naming the episode, field and
+step; a memory-mapped episode field is checked whole once, when it is first looked up. A damaged
+commit log is refused (never cut) on every open; :meth:`EpisodeStore.repair` (``lifd data repair
+STORE``) rebuilds it from the segments. docs/store.md describes the format and the rules.
+
 A field may be stored compressed on disk (``Field(..., compression="lz4")``, meant for images):
 each step becomes one LZ4 chunk with its own CRC-32, checked and decoded on every read, so a
 window of T steps decodes exactly T chunks and a single step one. A step that does not shrink
@@ -56,7 +63,15 @@ from lifd.errors import (
     UnknownFieldError,
 )
 
-__all__ = ["CompressionName", "DTypeName", "Episode", "EpisodeStore", "Field", "Windows"]
+__all__ = [
+    "CompressionName",
+    "DTypeName",
+    "Episode",
+    "EpisodeStore",
+    "Field",
+    "RepairReport",
+    "Windows",
+]
 
 DTypeName = Literal["u8", "i32", "i64", "f16", "f32", "f64", "bool"]
 CompressionName = Literal["lz4"]
@@ -148,12 +163,45 @@ class Windows:
     start: NDArray[np.int64]
 
 
+@dataclass(frozen=True)
+class RepairReport:
+    """What :meth:`EpisodeStore.repair` found and did.
+
+    Attributes:
+        store: the store's directory.
+        changed: whether anything was written (False: the log already listed every provable
+            episode and no segment held bytes past them).
+        log_records_before: intact records the old log started with.
+        episodes: episodes in the rebuilt log.
+        from_log: of those, records taken from the old log (anywhere in it, past damage too).
+        from_footers: records rebuilt from the footers the segments carry.
+        excluded: records found but left out, each with its reason (their bytes stay).
+        tails: segment bytes past the last proven episode, each a dict with ``field``,
+            ``offset``, ``bytes`` and ``saved_to`` (a copy; the segment keeps them too).
+        damaged_log: where the old log was kept (``commits.log.damaged-<n>``).
+        report: where this report was written (``repair-<n>.json``).
+    """
+
+    store: str
+    changed: bool
+    log_records_before: int
+    episodes: int
+    from_log: int
+    from_footers: int
+    excluded: tuple[str, ...]
+    tails: tuple[dict[str, Any], ...]
+    damaged_log: str | None
+    report: str | None
+
+
 class Episode(Mapping[str, NDArray[Any]]):
     """One committed episode: a read-only mapping from field name to a (T, *shape) array.
 
     Arrays of uncompressed fields are memory-mapped from the store's segment files: nothing is
-    copied until used. A compressed field is decoded whole into a new read-only array on every
-    lookup; for a few steps of it use :meth:`EpisodeStore.read`.
+    copied until used, and each field's bytes are checked against their checksums once, on
+    its first lookup through this object (CorruptDataError names the episode, field and step).
+    A compressed field is decoded whole into a new read-only array on every lookup (every chunk
+    checked); for a few steps of it use :meth:`EpisodeStore.read`.
     """
 
     def __init__(self, store: EpisodeStore, index: int) -> None:
@@ -161,10 +209,16 @@ class Episode(Mapping[str, NDArray[Any]]):
         self._store = store
         self.index = index
         self.length = int(store.lengths[index])
+        self._mapped: dict[str, NDArray[Any]] = {}
 
     def __getitem__(self, name: str) -> NDArray[Any]:
         """(T, *shape) array of field ``name``."""
-        return self._store._field_array(self.index, name)
+        a = self._mapped.get(name)
+        if a is None:
+            a = self._store._field_array(self.index, name)
+            if self._store._field(name).compression is None:
+                self._mapped[name] = a
+        return a
 
     def __iter__(self) -> Iterator[str]:
         """Field names in schema order."""
@@ -262,6 +316,11 @@ class EpisodeStore:
             StoreIOError: ``path`` is not a store.
             StoreStateError: another process is writing (with ``writable``).
             SchemaMismatchError: the store's fields differ from ``fields``.
+            CorruptDataError: the commit log and the segments disagree by more than a killed
+                writer can leave (a zeroed, emptied, cut or altered log, junk after it), in
+                either mode, so that nothing is cut and no episode silently disappears; the
+                message says what was found and to run ``lifd data repair PATH``. Also a
+                damaged schema file or a missing segment.
         """
         # Compare schemas on a read-only handle first, so a refused open never holds the lock.
         store = cls(_core.EpisodeStore.open(os.fspath(path), False))
@@ -272,6 +331,44 @@ class EpisodeStore:
         if writable:
             store = cls(_core.EpisodeStore.open(os.fspath(path), True))
         return store
+
+    @staticmethod
+    def repair(path: str | os.PathLike[str]) -> RepairReport:
+        """Rebuilds a damaged store's commit log from what its segments prove; deletes nothing.
+
+        Every episode written by this lifd carries a copy of its commit record (a footer) in one
+        segment. Repair collects the intact records of the old log (before and after any damage)
+        and the intact footers, keeps those whose bytes match all their checksums and overlap no
+        earlier one, renumbers them densely in segment order, and writes them as the new log
+        (atomically). The old log stays as ``commits.log.damaged-<n>``, segment bytes past the
+        last proven episode are copied to ``repair-<n>.tails/``, and the report goes to
+        ``repair-<n>.json``. Episodes of stores written before footers existed can only be
+        recovered from intact records of the old log.
+
+        Args:
+            path: the store's directory (no writer may hold it).
+
+        Returns:
+            The :class:`RepairReport`.
+
+        Raises:
+            StoreStateError: a writer holds the store.
+            StoreIOError: ``path`` is not a store.
+            CorruptDataError: the schema is damaged or a segment is missing.
+        """
+        d = json.loads(_core.EpisodeStore.repair(os.fspath(path)))
+        return RepairReport(
+            store=d["store"],
+            changed=bool(d["changed"]),
+            log_records_before=int(d["log_records_before"]),
+            episodes=int(d["episodes"]),
+            from_log=int(d["from_log"]),
+            from_footers=int(d["from_footers"]),
+            excluded=tuple(d["excluded"]),
+            tails=tuple(d["tails"]),
+            damaged_log=d["damaged_log"],
+            report=d["report"],
+        )
 
     def __enter__(self) -> EpisodeStore:
         """Context-managed use; see :meth:`__exit__`."""
@@ -385,8 +482,9 @@ class EpisodeStore:
         Raises:
             InvalidInputError: an index or step range outside the episode.
             UnknownFieldError: ``name`` is not a field.
-            CorruptDataError: a compressed chunk fails its checksum or does not decode (the
-                message names the episode, field and step).
+            CorruptDataError: stored bytes fail their checksum (a compressed chunk, or a
+                checksum block of an uncompressed field), a chunk does not decode, or the
+                segment was truncated (the message names the episode, field and step).
         """
         i = self._check_index(index)
         f = self._field(name)
@@ -419,6 +517,8 @@ class EpisodeStore:
                 f"episode {index}, field {name!r}: the segment file is shorter than the committed "
                 "data (it was truncated)"
             )
+        # The mapped bytes are checked once here; Episode keeps the map for later lookups.
+        self._core.verify_field(index, self._index[name])
         return np.memmap(
             path, dtype=f.numpy_dtype, mode="r", offset=offset, shape=(steps, *f.shape)
         )
@@ -455,6 +555,9 @@ class EpisodeStore:
 
         Returns:
             :class:`Windows` with (B, T, *shape) arrays.
+
+        Raises:
+            CorruptDataError: a gathered step fails its checksum (naming episode, field, step).
         """
         if not 0 <= seed < 2**64:
             raise InvalidInputError(f"seed must be in [0, 2**64), got {seed}")
@@ -481,7 +584,10 @@ class EpisodeStore:
             fields: which fields to gather (default: all).
 
         Returns:
-            :class:`Windows`.
+            :class:`Windows`; every step was checked against its checksum on the way.
+
+        Raises:
+            CorruptDataError: a gathered step fails its checksum (naming episode, field, step).
         """
         eps = np.ascontiguousarray(episodes, dtype=np.int64)
         sts = np.ascontiguousarray(starts, dtype=np.int64)

@@ -74,7 +74,7 @@ impl PyEpisodeStore {
     }
 
     /// Open an existing store; writable takes the one writer's lock and cuts any uncommitted
-    /// tail a killed writer left behind.
+    /// tail a killed writer left behind. A damaged log raises CorruptDataError in both modes.
     #[staticmethod]
     #[pyo3(signature = (path, writable = false))]
     fn open(py: Python<'_>, path: PathBuf, writable: bool) -> PyResult<Self> {
@@ -82,6 +82,14 @@ impl PyEpisodeStore {
         Ok(Self {
             inner: Backend::Disk(store),
         })
+    }
+
+    /// Rebuild a damaged store's commit log from what its segments prove (deletes nothing);
+    /// returns the report as JSON.
+    #[staticmethod]
+    fn repair(py: Python<'_>, path: PathBuf) -> PyResult<String> {
+        let report = py.detach(|| raise(Store::repair(&path)))?;
+        Ok(serde_json::to_string(&report).unwrap_or_default())
     }
 
     /// An in-memory store keeping at most capacity committed episodes (oldest evicted first).
@@ -108,7 +116,8 @@ impl PyEpisodeStore {
     }
 
     /// Copy steps start.. of field f of episode i into out (flat uint8, a whole number of
-    /// steps); compressed fields are checked and decoded on the way.
+    /// steps); every field is checked against its checksums on the way (compressed ones are
+    /// then decoded).
     #[pyo3(signature = (i, f, out, start = 0))]
     fn read(
         &self,
@@ -196,6 +205,14 @@ impl PyEpisodeStore {
     fn verify(&self, py: Python<'_>, i: usize) -> PyResult<()> {
         match &self.inner {
             Backend::Disk(s) => py.detach(|| raise(s.verify(i))),
+            Backend::Memory(m) => raise(m.meta(i).map(|_| ())),
+        }
+    }
+
+    /// Recompute the checksums of field f of episode i (before handing out a memory map).
+    fn verify_field(&self, py: Python<'_>, i: usize, f: usize) -> PyResult<()> {
+        match &self.inner {
+            Backend::Disk(s) => py.detach(|| raise(s.verify_field(i, f))),
             Backend::Memory(m) => raise(m.meta(i).map(|_| ())),
         }
     }
