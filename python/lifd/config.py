@@ -953,10 +953,6 @@ _MAX_DEPTH = 16
 """Nesting a config file or an override value may have (a real config needs four levels)."""
 
 
-class _RefusedError(Exception):
-    """YAML that a config refuses (an anchor, an alias, too deep); the message has the line."""
-
-
 class _ConfigLoader(yaml.SafeLoader):
     """Safe YAML loader that refuses anchors and aliases and nesting beyond `_MAX_DEPTH`.
 
@@ -974,14 +970,14 @@ class _ConfigLoader(yaml.SafeLoader):
         event: yaml.Event = self.peek_event()  # type: ignore[no-untyped-call]
         line = event.start_mark.line + 1 if event.start_mark is not None else 0
         if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None) is not None:
-            raise _RefusedError(
+            raise ConfigError(
                 f"line {line}: YAML anchors and aliases (&name, *name, <<: *name) are not "
                 "allowed in a config; write the value out"
             )
         self._depth += 1
         try:
             if self._depth > _MAX_DEPTH:
-                raise _RefusedError(f"line {line}: nested deeper than {_MAX_DEPTH} levels")
+                raise ConfigError(f"line {line}: nested deeper than {_MAX_DEPTH} levels")
             return super().compose_node(parent, index)
         finally:
             self._depth -= 1
@@ -991,7 +987,7 @@ def _parse_yaml(text: str) -> object:
     """Parse YAML with `_ConfigLoader`.
 
     Raises:
-        _RefusedError: An anchor, an alias or too deep a nesting.
+        ConfigError: An anchor, an alias or too deep a nesting (the line named, not the file).
         yaml.YAMLError: Malformed YAML.
         ValueError: An integer too long to convert.
     """
@@ -1007,12 +1003,12 @@ def _parse_json(text: str) -> object:
     try:
         data: object = json.loads(text)
     except RecursionError:
-        raise _RefusedError(f"nested deeper than {_MAX_DEPTH} levels") from None
+        raise ConfigError(f"nested deeper than {_MAX_DEPTH} levels") from None
     stack: list[tuple[object, int]] = [(data, 1)]
     while stack:
         node, depth = stack.pop()
         if depth > _MAX_DEPTH:
-            raise _RefusedError(f"nested deeper than {_MAX_DEPTH} levels")
+            raise ConfigError(f"nested deeper than {_MAX_DEPTH} levels")
         children = (
             node.values() if isinstance(node, dict) else node if isinstance(node, list) else ()
         )
@@ -1097,7 +1093,7 @@ def load(path: str | os.PathLike[str]) -> LifdConfig:
         raise ConfigError(f"cannot read config file {str(source)!r}: {e}") from e
     try:
         data = _parse_json(text) if fmt == "json" else _parse_yaml(text)
-    except _RefusedError as e:
+    except ConfigError as e:
         raise ConfigError(f"config file {str(source)!r}: {e}") from None
     except (json.JSONDecodeError, yaml.YAMLError) as e:
         raise ConfigError(f"config file {str(source)!r} is not valid {fmt.upper()}: {e}") from e
@@ -1199,7 +1195,7 @@ def _resolve(cfg: LifdConfig, key: str) -> tuple[list[str], object]:
 def _parse_value(raw: str, tp: object) -> object:
     try:
         value = _parse_yaml(raw)
-    except _RefusedError as e:
+    except ConfigError as e:
         raise ConfigError(f"value {_show(raw)}: {e}") from None
     except yaml.YAMLError as e:
         raise ConfigError(f"cannot parse value {_show(raw)}: {e}") from e
