@@ -13,14 +13,23 @@ import lifd
 import lifd.errors
 from lifd import _core, sci
 from lifd.errors import (
+    CameraError,
     CheckpointError,
     ConfigError,
     CorruptDataError,
+    GenerationError,
+    GLUnavailableError,
+    GripperError,
     InfeasibleAssignmentError,
     InvalidDtypeError,
     InvalidInputError,
     LifdError,
+    MetaWorldUnavailableError,
     NonFiniteError,
+    RobotConnectionError,
+    RobotError,
+    RobotFaultError,
+    RtdeWireError,
     SchemaMismatchError,
     ShapeError,
     StoreError,
@@ -31,13 +40,22 @@ from lifd.errors import (
 )
 
 ALL = (
+    CameraError,
     CheckpointError,
     ConfigError,
     CorruptDataError,
+    GenerationError,
+    GLUnavailableError,
+    GripperError,
     InfeasibleAssignmentError,
     InvalidDtypeError,
     InvalidInputError,
+    MetaWorldUnavailableError,
     NonFiniteError,
+    RobotConnectionError,
+    RobotError,
+    RobotFaultError,
+    RtdeWireError,
     SchemaMismatchError,
     ShapeError,
     StoreError,
@@ -87,6 +105,24 @@ def test_dtype_error_is_a_type_error():
     assert not issubclass(InvalidDtypeError, InvalidInputError)
 
 
+@pytest.mark.parametrize(
+    ("cls", "bases"),
+    [
+        (RtdeWireError, (InvalidInputError,)),
+        (MetaWorldUnavailableError, (ConfigError,)),
+        (GenerationError, (LifdError, RuntimeError)),
+        (GLUnavailableError, (LifdError, RuntimeError)),
+        (RobotError, (LifdError,)),
+        (RobotConnectionError, (RobotError, ConnectionError)),
+        (RobotFaultError, (RobotError, RuntimeError)),
+        (CameraError, (LifdError, ConnectionError)),
+        (GripperError, (LifdError, ConnectionError)),
+    ],
+)
+def test_the_classes_moved_here_keep_their_bases(cls: type[Exception], bases: tuple[type, ...]):
+    assert cls.__bases__ == bases
+
+
 def test_infeasible_is_a_value_error_but_not_invalid_input():
     assert issubclass(InfeasibleAssignmentError, ValueError)
     assert not issubclass(InfeasibleAssignmentError, InvalidInputError)
@@ -132,6 +168,13 @@ def test_classes_can_be_raised_and_caught_as_builtins(cls: type[Exception]):
         StoreError: None,
         StoreStateError: None,
         CorruptDataError: None,
+        GenerationError: RuntimeError,
+        GLUnavailableError: RuntimeError,
+        RobotError: None,
+        RobotConnectionError: ConnectionError,
+        RobotFaultError: RuntimeError,
+        CameraError: ConnectionError,
+        GripperError: ConnectionError,
     }.get(cls, ValueError)
     if cls is not LifdError and builtin is not None:
         with pytest.raises(builtin):
