@@ -1352,11 +1352,11 @@ impl Store {
                 for (k, block) in buf.chunks((b.steps as usize) * step).enumerate() {
                     if crc32fast::hash(block) != b.crc32[k] {
                         let first = k as u64 * b.steps;
-                        let last = (first + b.steps).min(steps) - 1;
-                        let which = if first == last {
+                        let end = (first + b.steps).min(steps);
+                        let which = if end == first + 1 {
                             format!("step {first}")
                         } else {
-                            format!("steps {first}..={last}")
+                            format!("steps {first}..{end}, one checksum block")
                         };
                         return Err(corrupt(format!("{changed} (in {which})")));
                     }
