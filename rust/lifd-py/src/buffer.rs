@@ -21,6 +21,7 @@ fn json_error(what: &str) -> impl FnOnce(serde_json::Error) -> PyErr + '_ {
 type Drawn<'py> = (Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>);
 
 /// On disk, or a bounded ring in memory.
+#[allow(clippy::large_enum_variant)] // one per handle; boxing would add an indirection per read
 enum Backend {
     Disk(Store),
     Memory(MemoryStore),
