@@ -92,3 +92,24 @@ def test_cli_encodes_procedural_scenes_and_prints_the_table(tmp_path, capsys, mo
     out = capsys.readouterr().out
     assert "unadapted E" in out
     assert "two-subset disagreement" in out
+
+
+@pytest.mark.parametrize("content", [b"", b"not a safetensors file at all", b"\xff" * 64])
+def test_a_garbage_encoder_file_is_a_checkpoint_error_naming_it(tmp_path, small, content):
+    from lifd.errors import CheckpointError
+
+    bad = tmp_path / "encoder.safetensors"
+    bad.write_bytes(content)
+    with pytest.raises(CheckpointError, match=r"encoder\.safetensors"):
+        train_teacher(small, tmp_path / "run", encoder_path=bad, steps=1, progress=False)
+
+
+def test_an_encoder_file_of_another_config_is_a_checkpoint_error(tmp_path, small):
+    from safetensors.torch import save_file
+
+    from lifd.errors import CheckpointError
+
+    other = tmp_path / "encoder.safetensors"
+    save_file({"patch_embed.weight": torch.zeros(3)}, other)
+    with pytest.raises(CheckpointError, match="does not fit the encoder"):
+        train_teacher(small, tmp_path / "run", encoder_path=other, steps=1, progress=False)

@@ -15,6 +15,7 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file
 from torch import Tensor, nn
 
@@ -59,7 +60,7 @@ def load_module(module: nn.Module, path: str | os.PathLike[str], what: str) -> N
     """
     try:
         state = load_file(path)
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, SafetensorError) as exc:
         raise CheckpointError(f"cannot read the {what} weights {str(path)!r}: {exc}") from exc
     own = module.state_dict()
     missing = sorted(set(own) - set(state))

@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file
 from torch import Tensor
 from tqdm import tqdm
 
@@ -38,6 +37,7 @@ from lifd.look.teacher import (
     sample_subsets,
 )
 from lifd.train.checkpoint import restore_training, save_training
+from lifd.train.parts import load_module
 from lifd.train.schedule import warmup_cosine
 
 __all__ = ["TeacherRun", "encode_views", "evaluate_teacher", "train_teacher"]
@@ -115,10 +115,8 @@ def evaluate_teacher(teacher: Teacher, views: Tensor) -> dict[str, float]:
 def _load_encoder(config: LifdConfig, encoder_path: str | Path | None) -> LookEncoder:
     encoder = LookEncoder(config.encoder, heads=())
     if encoder_path is not None:
-        state = load_file(encoder_path)
         # The stage-1 file holds the heads too; E only needs the backbone, adapters and LST.
-        own = encoder.state_dict()
-        encoder.load_state_dict({k: v for k, v in state.items() if k in own}, strict=True)
+        load_module(encoder, encoder_path, "encoder")
     encoder.freeze()
     return encoder
 
