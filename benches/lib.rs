@@ -1,4 +1,7 @@
-//! Deterministic inputs shared by the criterion benchmarks.
+//! Deterministic inputs shared by the criterion benchmarks, and the baselines they compare
+//! against ([`dp_baseline`]: Diffusion Policy's pose interpolator, `docs/dp-baseline.md`).
+
+pub mod dp_baseline;
 
 /// `n` uniform numbers in `[-0.5, 0.5)` from a fixed-seed LCG (no `rand` dependency needed).
 #[must_use]

@@ -12,7 +12,7 @@
 
 use std::io::{self, Write};
 
-use lifd_core::control::dp_baseline::{compare, MotionBench, MotionComparison, MotionMetrics};
+use lifd_benches::dp_baseline::{compare, MotionBench, MotionComparison, MotionMetrics};
 
 fn row(
     out: &mut impl Write,

@@ -2,7 +2,6 @@
 //! kinematics, jerk-limited trajectory streaming, our `URScript` servo program and the
 //! real-time loop that drives it.
 
-pub mod dp_baseline;
 pub mod kinematics;
 pub mod looper;
 pub mod protocol;

@@ -2,7 +2,7 @@
 //! interpolator ([`PoseInterpolator`], `docs/dp-baseline.md` §1), the synthetic 10 Hz chunked
 //! policy stream it is fed with ([`ChunkedStream`], `docs/dp-baseline.md` §2.3) and the comparison
 //! of both 125 Hz consumers, DP's interpolator and our
-//! [`Streamer`](crate::control::trajectory::Streamer) ([`compare`], [`MotionComparison`]).
+//! [`Streamer`](lifd_core::control::trajectory::Streamer) ([`compare`], [`MotionComparison`]).
 //!
 //! Written here from the description in `docs/dp-baseline.md`, not from Diffusion Policy's code.
 //! The interpolator is the piecewise-linear position / spherical-linear orientation plan through
@@ -11,8 +11,8 @@
 //! and [`PoseInterpolator::schedule_waypoint`] (DP's `SCHEDULE_WAYPOINT`). Segment speed is
 //! capped (translation and rotation separately); acceleration and jerk are not.
 //!
-//! Nothing here runs in the real-time loop: it exists so the benchmark (`benches/motion.rs`)
-//! and the tests measure the same thing.
+//! Nothing here runs in the real-time loop, and nothing in `lifd-core` uses it: it lives in the
+//! benches crate so the benchmark (`benches/motion.rs`) and the tests measure the same thing.
 
 #![allow(
     clippy::doc_markdown,
@@ -31,8 +31,8 @@ pub use stream::{Chunk, ChunkedStream, StreamConfig};
 
 use nalgebra::{UnitQuaternion, Vector3};
 
-use crate::control::kinematics::{quaternion_to_rotvec, Pose};
-use crate::error::{Error, Result};
+use lifd_core::control::kinematics::{quaternion_to_rotvec, Pose};
+use lifd_core::{Error, Result};
 
 /// Two waypoint times closer than this (seconds) are the same instant.
 const SAME_TIME: f64 = 1e-12;

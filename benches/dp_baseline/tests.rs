@@ -6,7 +6,69 @@
 use nalgebra::Vector3;
 
 use super::*;
-use crate::control::trajectory::test_support::assert_within_limits;
+use lifd_core::control::trajectory::{JointLimits, JointState, DOF};
+
+/// Checks a sampled stream against the limits, from the reported states and from finite
+/// differences of the positions alone (the core's trajectory tests check their streams the same
+/// way).
+fn assert_within_limits(samples: &[JointState], dt: f64, limits: &JointLimits) {
+    let rel = 1.0 + 1e-6;
+    for (n, s) in samples.iter().enumerate() {
+        for j in 0..DOF {
+            assert!(s.q[j].is_finite() && s.qd[j].is_finite() && s.qdd[j].is_finite());
+            assert!(
+                s.q[j] >= limits.position_min[j] - 1e-9,
+                "tick {n} joint {j} q"
+            );
+            assert!(
+                s.q[j] <= limits.position_max[j] + 1e-9,
+                "tick {n} joint {j} q"
+            );
+            assert!(
+                s.qd[j].abs() <= limits.velocity[j] * rel,
+                "tick {n} joint {j} qd"
+            );
+            assert!(
+                s.qdd[j].abs() <= limits.acceleration[j] * rel,
+                "tick {n} joint {j} qdd"
+            );
+        }
+    }
+    for w in samples.windows(2) {
+        for j in 0..DOF {
+            let v = (w[1].q[j] - w[0].q[j]) / dt;
+            assert!(
+                v.abs() <= limits.velocity[j] * rel + 1e-9,
+                "fd velocity {v}"
+            );
+            let jerk = (w[1].qdd[j] - w[0].qdd[j]) / dt;
+            assert!(
+                jerk.abs() <= limits.jerk[j] * rel + 1e-6,
+                "reported jerk {jerk}"
+            );
+        }
+    }
+    for w in samples.windows(3) {
+        for j in 0..DOF {
+            let a = (w[2].q[j] - 2.0 * w[1].q[j] + w[0].q[j]) / (dt * dt);
+            assert!(
+                a.abs() <= limits.acceleration[j] * rel + 1e-6,
+                "fd acceleration {a}"
+            );
+        }
+    }
+    for w in samples.windows(4) {
+        for j in 0..DOF {
+            let d3 = w[3].q[j] - 3.0 * w[2].q[j] + 3.0 * w[1].q[j] - w[0].q[j];
+            let jerk = d3 / (dt * dt * dt);
+            // Rounding of q (~1e-16) divided by dt^3 allows ~1e-6 rad/s^3 at 500 Hz.
+            assert!(
+                jerk.abs() <= limits.jerk[j] * rel + 1e-5,
+                "fd jerk {jerk} joint {j}"
+            );
+        }
+    }
+}
 
 fn at(x: f64) -> Pose {
     Pose::new([x, 0.2, 0.3], [std::f64::consts::PI, 0.0, 0.0])

@@ -4,8 +4,8 @@
 
 use nalgebra::Vector3;
 
-use crate::control::kinematics::Pose;
-use crate::error::{Error, Result};
+use lifd_core::control::kinematics::Pose;
+use lifd_core::{Error, Result};
 
 /// The parameters of a [`ChunkedStream`] (times in seconds, lengths in metres).
 #[derive(Debug, Clone, Copy, PartialEq)]

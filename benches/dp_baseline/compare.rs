@@ -6,9 +6,9 @@
 use nalgebra::{Isometry3, Translation3, Vector3};
 
 use super::{ChunkedStream, PoseInterpolator, SpeedLimits, StreamConfig};
-use crate::control::kinematics::{Joints, Kinematics, Pose};
-use crate::control::trajectory::{JointLimits, JointState, Schedule, Streamer};
-use crate::error::{Error, Result};
+use lifd_core::control::kinematics::{Joints, Kinematics, Pose};
+use lifd_core::control::trajectory::{JointLimits, JointState, Schedule, Streamer};
+use lifd_core::{Error, Result};
 
 /// A chunk counts as received at a tick at most this much before its time (rounding of
 /// `k * dt` against `issued_at`).
