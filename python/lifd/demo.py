@@ -41,7 +41,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -377,36 +377,46 @@ def phase_prepare(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
     return {"episodes": count, "action_coding": cfg.policy.action_coding}
 
 
-def _train(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
-    """Shared keyword arguments of the recurrent stages."""
+def _train(s: DemoSettings, steps: int) -> dict[str, Any]:
+    """Shared keyword arguments of the recurrent stages, ``steps`` optimiser steps."""
     from lifd.train.distributed import init_from_env
+    from lifd.train.options import RunOptions, StoreOptions
+    from lifd.train.parts import LanguageChoice
 
     root = s.out / "train"
     return {
         "encoder_path": root / "look" / "encoder.safetensors",
-        "cache_dir": root / "cache",
-        "batch_size": s.scale.batch_size,
-        "window": s.scale.window,
-        "language": s.language,
-        "checkpoint_every": 100,
-        "progress": s.progress,
-        "where": init_from_env(),
+        "options": RunOptions(
+            steps=steps,
+            batch_size=s.scale.batch_size,
+            checkpoint_every=100,
+            progress=s.progress,
+            where=init_from_env(),
+        ),
+        "demos": StoreOptions(
+            window=s.scale.window,
+            language=cast("LanguageChoice", s.language),  # checked by DemoSettings
+            cache_dir=root / "cache",
+        ),
     }
 
 
 def phase_look(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
     """Stage 1: adapt the tiny encoder on procedural multi-view scenes."""
     from lifd.train.look import train_look
+    from lifd.train.options import RunOptions
 
     run = train_look(
         cfg,
         s.out / "train" / "look",
-        steps=s.scale.look_steps,
-        batch_size=s.scale.look_batch,
         views=s.scale.look_views,
         held_out=1,
-        checkpoint_every=100,
-        progress=s.progress,
+        options=RunOptions(
+            steps=s.scale.look_steps,
+            batch_size=s.scale.look_batch,
+            checkpoint_every=100,
+            progress=s.progress,
+        ),
     )
     keys = ("loss", "depth_abs_rel", "rotation_error_deg")
     return {
@@ -419,20 +429,21 @@ def phase_teacher(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
     """Stage 2: the teacher on the demos' training views (held-out episodes score it)."""
     import torch
 
+    from lifd.train.options import RunOptions
     from lifd.train.parts import frozen_encoder, prepare_caches
     from lifd.train.teacher import train_teacher
     from lifd.train.windows import TrainData
 
-    kw = _train(s, cfg)
+    kw = _train(s, s.scale.teacher_steps)
     encoder = frozen_encoder(cfg, kw["encoder_path"])
     caches = prepare_caches(
         cfg,
         s.out / "train-demos",
-        kw["cache_dir"],
+        kw["demos"].cache_dir,
         encoder,
         None,
-        language=kw["language"],
-        where=kw["where"],
+        language=kw["demos"].language,
+        where=kw["options"].where,
         progress=s.progress,
     )
     data = TrainData(caches.frames, held_out=0.2, seed=cfg.train.seed)
@@ -443,10 +454,12 @@ def phase_teacher(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
     run = train_teacher(
         cfg,
         s.out / "train" / "teacher",
-        steps=s.scale.teacher_steps,
-        batch_size=s.scale.batch_size,
-        checkpoint_every=100,
-        progress=s.progress,
+        options=RunOptions(
+            steps=s.scale.teacher_steps,
+            batch_size=s.scale.batch_size,
+            checkpoint_every=100,
+            progress=s.progress,
+        ),
         pool=pool,
         held_out_pool=[held],
     )
@@ -457,14 +470,12 @@ def phase_imagine(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
     """Stage 3: Imagine toward the frozen teacher's targets."""
     from lifd.train.imagine import train_imagine
 
-    kw = _train(s, cfg)
     run = train_imagine(
         replace(cfg, train=replace(cfg.train, lr=s.scale.imagine_lr)),
         s.out / "train-demos",
         s.out / "train" / "imagine",
         teacher_path=s.out / "train" / "teacher" / "teacher.safetensors",
-        steps=s.scale.imagine_steps,
-        **kw,
+        **_train(s, s.scale.imagine_steps),
     )
     return {"before": run.before, "after": run.after}
 
@@ -473,16 +484,14 @@ def phase_policy(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
     """Stage 4: Focus and Do on the frozen Imagine's scenes."""
     from lifd.train.policy import train_policy
 
-    kw = _train(s, cfg)
     run = train_policy(
         _with_gripper_levels(s, cfg),
         s.out / "train-demos",
         s.out / "train" / "policy",
         teacher_path=s.out / "train" / "teacher" / "teacher.safetensors",
         imagine_path=s.out / "train" / "imagine" / "imagine.safetensors",
-        steps=s.scale.policy_steps,
         scene_steps=s.scale.scene_steps,
-        **kw,
+        **_train(s, s.scale.policy_steps),
     )
     return {"before": run.before, "after": run.after, "samples_per_s": run.samples_per_s}
 

@@ -25,14 +25,18 @@ WORKER = textwrap.dedent(
     from lifd.train.distributed import all_equal, init_from_env, shutdown
     from lifd.train.fixture import SMALL_OVERRIDES
     from lifd.train.imagine import train_imagine
+    from lifd.train.options import RunOptions, StoreOptions
     from lifd.train.parts import fresh_imagine
 
     store, out = sys.argv[1], Path(sys.argv[2])
     cfg = apply_overrides(preset("tiny"), list(SMALL_OVERRIDES))
     where = init_from_env(device="cpu")
     run = train_imagine(
-        cfg, store, out / "run", steps=3, batch_size=2, window=3, language="hashed",
-        checkpoint_every=1, progress=False, where=where, evaluate=False,
+        cfg, store, out / "run",
+        options=RunOptions(
+            steps=3, batch_size=2, checkpoint_every=1, progress=False, where=where, evaluate=False
+        ),
+        demos=StoreOptions(window=3, language="hashed"),
     )
     assert run.model is not None
     flat = torch.cat([p.detach().reshape(-1) for p in run.model.parameters()])
@@ -85,17 +89,17 @@ STAGED = textwrap.dedent(
     from lifd.train.distributed import init_from_env, shutdown
     from lifd.train.fixture import SMALL_OVERRIDES
     from lifd.train.joint import train_joint
+    from lifd.train.options import RunOptions, StoreOptions
     from lifd.train.staged import train_staged
 
     cfg = apply_overrides(preset("tiny"), list(SMALL_OVERRIDES))
     where = init_from_env(device="cpu")
-    train_staged(
-        cfg, sys.argv[1], sys.argv[2], steps=3, look_steps=0, batch_size=2, window=3,
-        language="hashed", progress=False, where=where,
-    )
+    options = RunOptions(steps=3, batch_size=2, progress=False, where=where)
+    demos = StoreOptions(window=3, language="hashed")
+    train_staged(cfg, sys.argv[1], sys.argv[2], look_steps=0, options=options, demos=demos)
     train_joint(
-        cfg, sys.argv[1], sys.argv[2] + "-joint", cache_dir=sys.argv[2] + "/cache", steps=3,
-        batch_size=2, window=3, language="hashed", progress=False, where=where,
+        cfg, sys.argv[1], sys.argv[2] + "-joint", options=options,
+        demos=StoreOptions(window=3, language="hashed", cache_dir=sys.argv[2] + "/cache"),
     )
     shutdown()
     """

@@ -59,7 +59,8 @@ def test_run_writes_its_folder_and_scores_held_out_episodes(tmp_path, cfg, store
 def test_resume_after_an_interruption_gives_the_same_weights(tmp_path, cfg, store, cache):
     kw = run_kwargs(cache, checkpoint_every=1, evaluate=False)
     train_imagine(cfg, store, tmp_path / "straight", **kw)
-    train_imagine(cfg, store, tmp_path / "broken", stop_after=2, **kw)
+    broken = run_kwargs(cache, checkpoint_every=1, evaluate=False, stop_after=2)
+    train_imagine(cfg, store, tmp_path / "broken", **broken)
     assert (tmp_path / "broken" / "latest").read_text() == "ckpt-00000002"
     again = train_imagine(cfg, store, tmp_path / "broken", **kw)
     assert again.resumed_from == 2

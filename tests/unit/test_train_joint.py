@@ -74,8 +74,14 @@ def test_run_writes_its_parts_and_resumes_exactly(tmp_path, cfg, store, cache):
     assert torch.equal(model.teacher.target.queries, teacher["target.queries"])
     fresh = Teacher(cfg.teacher, cfg.d).state_dict()
     assert not torch.equal(teacher["target.queries"], fresh["target.queries"])  # EMA moved
-    train_joint(cfg, store, tmp_path / "b", stop_after=3, evaluate=False, **kw)
-    again = train_joint(cfg, store, tmp_path / "b", evaluate=False, **kw)
+    quiet = run_kwargs(cache, checkpoint_every=2, evaluate=False)
+    train_joint(
+        cfg,
+        store,
+        tmp_path / "b",
+        **run_kwargs(cache, checkpoint_every=2, evaluate=False, stop_after=3),
+    )
+    again = train_joint(cfg, store, tmp_path / "b", **quiet)
     assert again.resumed_from == 3
     other = load_file(tmp_path / "b" / "teacher.safetensors")
     assert all(torch.equal(teacher[k], other[k]) for k in teacher)

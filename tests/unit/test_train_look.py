@@ -7,6 +7,7 @@ import json
 import pytest
 import torch
 from safetensors.torch import load_file
+from train_helpers import split_options
 
 from lifd.cli.main import main
 from lifd.config import apply_overrides, preset
@@ -26,7 +27,9 @@ def small():
 
 def test_run_writes_weights_adapters_log_and_report(tmp_path, small):
     run = train_look(
-        small, tmp_path, steps=3, batch_size=1, views=2, checkpoint_every=2, progress=False
+        small,
+        tmp_path,
+        **split_options(steps=3, batch_size=1, views=2, checkpoint_every=2, progress=False),
     )
     assert run.steps == 3
     assert {"loss", "loss_cam", "loss_depth", "loss_pmap", "loss_track"} <= set(run.before)
@@ -44,7 +47,7 @@ def test_run_writes_weights_adapters_log_and_report(tmp_path, small):
 def test_only_adapters_and_heads_change(tmp_path, small):
     torch.manual_seed(small.train.seed)
     initial = LookEncoder(small.encoder).state_dict()
-    train_look(small, tmp_path, steps=2, batch_size=1, views=2, progress=False)
+    train_look(small, tmp_path, **split_options(steps=2, batch_size=1, views=2, progress=False))
     trained = load_file(tmp_path / "encoder.safetensors")
     changed = {k for k in initial if not torch.equal(initial[k], trained[k])}
     assert any(k.startswith("lora.") for k in changed)
@@ -61,7 +64,7 @@ def test_resume_after_a_crash_matches_an_uninterrupted_run(tmp_path, small):
             raise RuntimeError("killed")
         return source(step)
 
-    kw = {"steps": 5, "batch_size": 1, "views": 2, "checkpoint_every": 1, "progress": False}
+    kw = split_options(steps=5, batch_size=1, views=2, checkpoint_every=1, progress=False)
     with pytest.raises(RuntimeError, match="killed"):
         train_look(small, tmp_path, data=crashing, **kw)
     resumed = train_look(small, tmp_path, **kw)
@@ -92,6 +95,8 @@ def test_cli_rejects_bad_counts(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_short_tiny_run_lowers_every_loss_term_on_held_out_scenes(tmp_path):
-    run = train_look(preset("tiny"), tmp_path, steps=40, batch_size=2, views=4, progress=False)
+    run = train_look(
+        preset("tiny"), tmp_path, **split_options(steps=40, batch_size=2, views=4, progress=False)
+    )
     for key in ("loss", "loss_cam", "loss_depth", "loss_pmap", "loss_track", "depth_abs_rel"):
         assert run.after[key] < run.before[key], key

@@ -131,7 +131,8 @@ def test_run_lowers_validation_l1_exports_a_model_and_resumes(tmp_path, cfg, sto
     assert torch.equal(model.action_std, state["action_std"])
     assert torch.equal(model.head.mlp[0].weight, state["head.mlp.0.weight"])
     assert not torch.equal(model.action_std, torch.ones_like(model.action_std))
-    broken = train_policy(cfg, store, tmp_path / "b", stop_after=7, **kw)
+    stopped = run_kwargs(cache, steps=30, batch_size=4, checkpoint_every=10, stop_after=7)
+    broken = train_policy(cfg, store, tmp_path / "b", **stopped)
     assert broken.resumed_from is None
     again = train_policy(cfg, store, tmp_path / "b", **kw)
     assert again.resumed_from == 7
@@ -184,7 +185,12 @@ def test_film_only_run_trains_imagine_with_the_policy_and_scores_its_sci(
     assert any(not torch.equal(trained[k], fresh[k]) for k in readout)
     assert json.loads((tmp_path / "a" / "report.json").read_text())["film_only"] is True
     # Exact resume covers the Imagine it trains, too.
-    train_policy(film, store, tmp_path / "b", stop_after=5, **kw)
+    train_policy(
+        film,
+        store,
+        tmp_path / "b",
+        **run_kwargs(cache, steps=12, batch_size=4, checkpoint_every=4, stop_after=5),
+    )
     again = train_policy(film, store, tmp_path / "b", **kw)
     assert again.resumed_from == 5
     other = load_file(tmp_path / "b" / "imagine.safetensors")

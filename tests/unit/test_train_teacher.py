@@ -11,7 +11,10 @@ from safetensors.torch import load_file
 from lifd.cli.main import main
 from lifd.config import apply_overrides, preset
 from lifd.look.teacher import Teacher
+from lifd.train.options import RunOptions
 from lifd.train.teacher import train_teacher
+
+ONE_STEP = RunOptions(steps=1, progress=False)
 
 SMALL = ["encoder.image_size=28", "encoder.depth=4", "encoder.patch_embed_depth=1"]
 SMALL += ["encoder.dpt_layers=[0,1,2,3]", "teacher.view_names=[front,top,left]"]
@@ -34,12 +37,9 @@ def test_run_lowers_disagreement_and_writes_its_files(tmp_path, small):
     run = train_teacher(
         small,
         tmp_path,
-        steps=30,
-        batch_size=8,
         pool=pool,
         held_out_pool=held,
-        checkpoint_every=10,
-        progress=False,
+        options=RunOptions(steps=30, batch_size=8, checkpoint_every=10, progress=False),
     )
     assert run.after["disagreement"] < run.before["disagreement"]
     assert run.after["effective_rank"] > 2
@@ -54,12 +54,9 @@ def test_run_lowers_disagreement_and_writes_its_files(tmp_path, small):
 def test_resume_after_a_crash_matches_an_uninterrupted_run(tmp_path, small, monkeypatch):
     pool, held = pools(small)
     kw = {
-        "steps": 6,
-        "batch_size": 4,
         "pool": pool,
         "held_out_pool": held,
-        "checkpoint_every": 1,
-        "progress": False,
+        "options": RunOptions(steps=6, batch_size=4, checkpoint_every=1, progress=False),
     }
     calls = {"n": 0}
     real = Teacher.update_target
@@ -101,7 +98,7 @@ def test_a_garbage_encoder_file_is_a_checkpoint_error_naming_it(tmp_path, small,
     bad = tmp_path / "encoder.safetensors"
     bad.write_bytes(content)
     with pytest.raises(CheckpointError, match=r"encoder\.safetensors"):
-        train_teacher(small, tmp_path / "run", encoder_path=bad, steps=1, progress=False)
+        train_teacher(small, tmp_path / "run", encoder_path=bad, options=ONE_STEP)
 
 
 def test_an_encoder_file_of_another_config_is_a_checkpoint_error(tmp_path, small):
@@ -112,4 +109,4 @@ def test_an_encoder_file_of_another_config_is_a_checkpoint_error(tmp_path, small
     other = tmp_path / "encoder.safetensors"
     save_file({"patch_embed.weight": torch.zeros(3)}, other)
     with pytest.raises(CheckpointError, match="does not fit the encoder"):
-        train_teacher(small, tmp_path / "run", encoder_path=other, steps=1, progress=False)
+        train_teacher(small, tmp_path / "run", encoder_path=other, options=ONE_STEP)

@@ -9,6 +9,7 @@ pytest finds fixtures by their module-level names.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +18,7 @@ import torch
 
 from lifd.config import LifdConfig, apply_overrides, preset
 from lifd.train.fixture import SMALL_OVERRIDES, synthetic_demo_store
+from lifd.train.options import RunOptions, StoreOptions
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -49,6 +51,18 @@ def stage_fixtures(name: str) -> tuple[Callable[..., Any], ...]:
     return one_thread, cfg, store, cache
 
 
+def split_options(**flat: Any) -> dict[str, Any]:
+    """Trainer keywords from one flat set: `RunOptions` and `StoreOptions` fields grouped into
+    ``options`` / ``demos``, the rest (paths, pools, ``views``, ...) passed on as they are."""
+    run = {f.name for f in fields(RunOptions)}
+    store = {f.name for f in fields(StoreOptions)}
+    out = {k: v for k, v in flat.items() if k not in run | store}
+    out["options"] = RunOptions(**{k: v for k, v in flat.items() if k in run})
+    if store & flat.keys():
+        out["demos"] = StoreOptions(**{k: v for k, v in flat.items() if k in store})
+    return out
+
+
 def run_kwargs(cache: Path, **changes: Any) -> dict[str, Any]:
     """Keywords of a short, quiet stage run on the hashed language encoder, with ``changes``."""
     kw: dict[str, Any] = {
@@ -59,4 +73,4 @@ def run_kwargs(cache: Path, **changes: Any) -> dict[str, Any]:
         "language": "hashed",
         "progress": False,
     }
-    return kw | changes
+    return split_options(**(kw | changes))

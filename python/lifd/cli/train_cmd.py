@@ -9,6 +9,7 @@ procedural scenes; ``imagine``, ``policy``, ``joint`` and ``staged`` read a demo
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -127,18 +128,22 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out or f"runs/{args.stage}-{cfg.name}")
     if args.stage in _STORE_STAGES:
         return _run_store_stage(args, cfg, out)
+    from lifd.train.options import RunOptions  # torch is imported only when training
+
     result: Any
     if args.stage == "look":
-        from lifd.train.look import train_look  # torch is imported only when training
+        from lifd.train.look import train_look
 
         result = train_look(
             cfg,
             out,
-            steps=args.steps,
-            batch_size=args.batch_size,
             views=args.views,
-            resume=not args.fresh,
-            progress=not args.quiet,
+            options=RunOptions(
+                steps=args.steps,
+                batch_size=args.batch_size,
+                resume=not args.fresh,
+                progress=not args.quiet,
+            ),
         )
         shown, files = _SHOWN, "encoder.safetensors, lora.safetensors"
     else:
@@ -156,10 +161,12 @@ def run(args: argparse.Namespace) -> int:
             cfg,
             out,
             encoder_path=encoder,
-            steps=args.steps,
-            batch_size=args.batch_size,
-            resume=not args.fresh,
-            progress=not args.quiet,
+            options=RunOptions(
+                steps=args.steps,
+                batch_size=args.batch_size,
+                resume=not args.fresh,
+                progress=not args.quiet,
+            ),
         )
         shown, files = _TEACHER_SHOWN, "teacher.safetensors"
     if result.resumed_from is not None:
@@ -243,6 +250,7 @@ def _run_store_stage(args: argparse.Namespace, cfg: Any, out: Path) -> int:  # n
         raise ConfigError(f"--held-out must be in [0, 1), got {args.held_out}")
     from lifd.do.actions import with_store_gripper_levels
     from lifd.train.distributed import init_from_env, shutdown
+    from lifd.train.options import RunOptions, StoreOptions
 
     if args.stage != "imagine" and not cfg.policy.gripper_levels:
         # A hint, not a default: a store's last action component may be few-valued without
@@ -256,17 +264,16 @@ def _run_store_stage(args: argparse.Namespace, cfg: Any, out: Path) -> int:  # n
                 "(as lifd demo does)"
             )
     where = init_from_env()
-    common: dict[str, Any] = {
-        "steps": args.steps,
-        "batch_size": args.batch_size,
-        "window": args.window,
-        "held_out": args.held_out,
-        "language": args.language,
-        "resume": not args.fresh,
-        "checkpoint_every": args.checkpoint_every,
-        "progress": not args.quiet and where.is_main,
-        "where": where,
-    }
+    options = RunOptions(
+        steps=args.steps,
+        batch_size=args.batch_size,
+        resume=not args.fresh,
+        checkpoint_every=args.checkpoint_every,
+        progress=not args.quiet and where.is_main,
+        where=where,
+    )
+    demos = StoreOptions(window=args.window, held_out=args.held_out, language=args.language)
+    common: dict[str, Any] = {"options": options, "demos": demos}
     name = cfg.name
     try:
         if args.stage == "staged":
@@ -283,7 +290,7 @@ def _run_store_stage(args: argparse.Namespace, cfg: Any, out: Path) -> int:  # n
             if where.is_main:
                 _print_staged(run.report, out)
             return 0
-        common["cache_dir"] = args.cache
+        common["demos"] = replace(demos, cache_dir=args.cache)
         encoder = _default(args.encoder, f"runs/look-{name}/encoder.safetensors", "encoder")
         if encoder is not None:
             check_weights(cfg, encoder, "--encoder", "encoder")

@@ -41,9 +41,9 @@ from lifd.errors import ConfigError, InvalidInputError
 from lifd.files import save_tensors_atomic
 from lifd.imagine.model import Imagine, ImagineContext
 from lifd.sci import scene_contradiction
-from lifd.train.distributed import Dist
 from lifd.train.loop import train_loop
-from lifd.train.parts import LanguageChoice, fresh_imagine, run_report, scored_episodes, setup_run
+from lifd.train.options import RunOptions, StoreOptions
+from lifd.train.parts import fresh_imagine, run_report, scored_episodes, setup_run
 from lifd.train.windows import TrainData, WindowBatch
 
 __all__ = [
@@ -201,18 +201,8 @@ def train_imagine(
     *,
     encoder_path: str | os.PathLike[str] | None = None,
     teacher_path: str | os.PathLike[str] | None = None,
-    cache_dir: str | os.PathLike[str] | None = None,
-    steps: int | None = None,
-    batch_size: int | None = None,
-    window: int | None = None,
-    held_out: float = 0.2,
-    language: LanguageChoice = "minilm",
-    resume: bool = True,
-    checkpoint_every: int = 50,
-    progress: bool = True,
-    where: Dist | None = None,
-    stop_after: int | None = None,
-    evaluate: bool = True,
+    options: RunOptions | None = None,
+    demos: StoreOptions | None = None,
 ) -> ImagineRun:
     """Train Imagine toward the frozen teacher's targets on a demo store; write the run folder.
 
@@ -222,18 +212,10 @@ def train_imagine(
         out_dir: run folder; an existing run there is resumed when ``resume`` is True.
         encoder_path: stage-1 ``encoder.safetensors`` (None: unadapted E).
         teacher_path: stage-2 ``teacher.safetensors`` (None: an untrained teacher).
-        cache_dir: where the feature caches live (default ``<out_dir>/cache``).
-        steps: optimiser steps (default ``train.steps``).
-        batch_size: windows per step and rank (default ``train.batch_size``).
-        window: T, steps per window (default ``train.window``).
-        held_out: fraction of episodes held out for the scores.
-        language: sentence encoder for ``e_L`` (stored in the caches).
-        resume: continue from the newest checkpoint.
-        checkpoint_every: steps between checkpoints.
-        progress: progress bars.
-        where: the process group (default :func:`init_from_env`).
-        stop_after: stop after this many steps (a deliberate interruption, for tests).
-        evaluate: score held-out episodes before and after.
+        options: how the call runs (`RunOptions`: steps, batch, checkpoints, resume,
+            progress, process group, stop_after, evaluate).
+        demos: how the demo store is read (`StoreOptions`: window, held-out fraction,
+            language encoder, cache folder).
 
     Returns:
         An :class:`ImagineRun`.
@@ -241,6 +223,24 @@ def train_imagine(
     Raises:
         ConfigError: under ``ablation.film_only`` (no completion objective to train).
     """
+    options = options or RunOptions()
+    steps, batch_size, resume, checkpoint_every, progress, where, stop_after, evaluate = (
+        options.steps,
+        options.batch_size,
+        options.resume,
+        options.checkpoint_every,
+        options.progress,
+        options.where,
+        options.stop_after,
+        options.evaluate,
+    )
+    demos = demos or StoreOptions()
+    window, held_out, language, cache_dir = (
+        demos.window,
+        demos.held_out,
+        demos.language,
+        demos.cache_dir,
+    )
     if config.ablation.film_only:
         raise ConfigError(
             "ablation.film_only has no completion objective: its readout learns from the "

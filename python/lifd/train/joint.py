@@ -54,8 +54,8 @@ from lifd.train.cache import build_scenes, build_targets, module_fingerprint
 from lifd.train.distributed import Dist
 from lifd.train.imagine import evaluate_imagine
 from lifd.train.loop import train_loop
+from lifd.train.options import RunOptions, StoreOptions
 from lifd.train.parts import (
-    LanguageChoice,
     export_model,
     fresh_imagine,
     fresh_teacher,
@@ -285,19 +285,9 @@ def train_joint(
     out_dir: str | os.PathLike[str],
     *,
     encoder_path: str | os.PathLike[str] | None = None,
-    cache_dir: str | os.PathLike[str] | None = None,
-    steps: int | None = None,
-    batch_size: int | None = None,
-    window: int | None = None,
     scene_steps: int = 4,
-    held_out: float = 0.2,
-    language: LanguageChoice = "minilm",
-    resume: bool = True,
-    checkpoint_every: int = 50,
-    progress: bool = True,
-    where: Dist | None = None,
-    stop_after: int | None = None,
-    evaluate: bool = True,
+    options: RunOptions | None = None,
+    demos: StoreOptions | None = None,
 ) -> JointRun:
     """Train teacher, Imagine, slots and policy together on a demo store; write the run folder.
 
@@ -306,23 +296,33 @@ def train_joint(
         store: the demo store.
         out_dir: run folder (resumed when ``resume``).
         encoder_path: stage-1 ``encoder.safetensors`` (None: unadapted E); E stays frozen.
-        cache_dir: feature caches (default ``<out_dir>/cache``).
-        steps: optimiser steps (default ``train.steps``).
-        batch_size: windows (and distillation view sets) per step and rank.
-        window: T (default ``train.window``).
+        options: how the call runs (`RunOptions`: steps, batch, checkpoints, resume,
+            progress, process group, stop_after, evaluate).
+        demos: how the demo store is read (`StoreOptions`: window, held-out fraction,
+            language encoder, cache folder).
         scene_steps: J of the scenes the held-out policy score reads.
-        held_out: fraction of episodes held out.
-        language: sentence encoder for ``e_L``.
-        resume: continue from the newest checkpoint.
-        checkpoint_every: steps between checkpoints.
-        progress: progress bars.
-        where: the process group (default :func:`init_from_env`).
-        stop_after: stop after this many steps (for tests of resume).
-        evaluate: score held-out episodes before and after.
 
     Returns:
         A :class:`JointRun`.
     """
+    options = options or RunOptions()
+    steps, batch_size, resume, checkpoint_every, progress, where, stop_after, evaluate = (
+        options.steps,
+        options.batch_size,
+        options.resume,
+        options.checkpoint_every,
+        options.progress,
+        options.where,
+        options.stop_after,
+        options.evaluate,
+    )
+    demos = demos or StoreOptions()
+    window, held_out, language, cache_dir = (
+        demos.window,
+        demos.held_out,
+        demos.language,
+        demos.cache_dir,
+    )
     started = time.perf_counter()
     run = setup_run(
         config,

@@ -32,6 +32,7 @@ from lifd.look.geometry import pose_encoding_to_extrinsics_intrinsics, rotation_
 from lifd.look.losses import encoder_loss
 from lifd.look.synthetic import GeometryBatch, synthetic_scenes
 from lifd.train.checkpoint import restore_training, save_training
+from lifd.train.options import RunOptions
 from lifd.train.schedule import warmup_cosine
 
 __all__ = ["LookRun", "evaluate_look", "synthetic_source", "train_look"]
@@ -123,34 +124,36 @@ def train_look(
     config: LifdConfig,
     out_dir: str | Path,
     *,
-    steps: int | None = None,
-    batch_size: int | None = None,
     views: int = 4,
     held_out: int = 2,
-    resume: bool = True,
-    checkpoint_every: int = 50,
     data: BatchSource | None = None,
     held_out_data: list[GeometryBatch] | None = None,
-    progress: bool = True,
+    options: RunOptions | None = None,
 ) -> LookRun:
     """Adapt the Look encoder geometrically and write the run folder.
 
     Args:
         config: the whole config; ``encoder`` sizes the model, ``train`` the optimiser.
         out_dir: run folder; an existing run there is resumed when ``resume`` is True.
-        steps: total optimiser steps (default ``config.train.steps``).
-        batch_size: scenes per step (default ``config.train.batch_size``).
+        options: how the call runs (`RunOptions`: steps, batch, checkpoints, resume,
+            progress).
         views: frames per scene.
         held_out: held-out batches scored before and after.
-        resume: continue from the newest checkpoint in ``out_dir`` if there is one.
-        checkpoint_every: steps between checkpoints (and log lines).
         data: step -> training batch; default procedural scenes (:mod:`lifd.look.synthetic`).
         held_out_data: held-out batches; default procedural scenes with unseen seeds.
-        progress: show a progress bar.
 
     Returns:
         A :class:`LookRun` with before/after metrics.
     """
+    options = options or RunOptions()
+    options.refuse("train_look", "where", "stop_after", "evaluate")
+    steps, batch_size, resume, checkpoint_every, progress = (
+        options.steps,
+        options.batch_size,
+        options.resume,
+        options.checkpoint_every,
+        options.progress,
+    )
     started = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -58,11 +58,10 @@ from lifd.files import save_tensors_atomic
 from lifd.focus.slots import SceneReadout, make_readout
 from lifd.imagine.model import Imagine
 from lifd.train.cache import build_scenes, module_fingerprint
-from lifd.train.distributed import Dist
 from lifd.train.imagine import evaluate_imagine
 from lifd.train.loop import train_loop
+from lifd.train.options import RunOptions, StoreOptions
 from lifd.train.parts import (
-    LanguageChoice,
     export_model,
     fresh_imagine,
     load_module,
@@ -329,18 +328,9 @@ def train_policy(
     encoder_path: str | os.PathLike[str] | None = None,
     teacher_path: str | os.PathLike[str] | None = None,
     imagine_path: str | os.PathLike[str] | None = None,
-    cache_dir: str | os.PathLike[str] | None = None,
-    steps: int | None = None,
-    batch_size: int | None = None,
-    window: int | None = None,
     scene_steps: int = 4,
-    held_out: float = 0.2,
-    language: LanguageChoice = "minilm",
-    resume: bool = True,
-    checkpoint_every: int = 50,
-    progress: bool = True,
-    where: Dist | None = None,
-    stop_after: int | None = None,
+    options: RunOptions | None = None,
+    demos: StoreOptions | None = None,
 ) -> PolicyRun:
     """Train slots and policy on scenes from the frozen Imagine; write the run folder.
 
@@ -354,22 +344,32 @@ def train_policy(
         teacher_path: stage-2 ``teacher.safetensors`` (only part of the cache key here).
         imagine_path: stage-3 ``imagine.safetensors`` (None: an untrained Imagine; under
             ``film_only`` its start, LST statistics set from the training frames).
-        cache_dir: feature caches (default ``<out_dir>/cache``).
-        steps: optimiser steps (default ``train.steps``).
-        batch_size: windows per step and rank (default ``train.batch_size``).
-        window: T (default ``train.window``).
+        options: how the call runs (`RunOptions`: steps, batch, checkpoints, resume,
+            progress, process group, stop_after, evaluate).
+        demos: how the demo store is read (`StoreOptions`: window, held-out fraction,
+            language encoder, cache folder).
         scene_steps: J of the cached ``Ŝ_t`` (small: the scenes are computed once).
-        held_out: fraction of episodes held out.
-        language: sentence encoder for ``e_L``.
-        resume: continue from the newest checkpoint.
-        checkpoint_every: steps between checkpoints.
-        progress: progress bars.
-        where: the process group (default :func:`init_from_env`).
-        stop_after: stop after this many steps (for tests of resume).
 
     Returns:
         A :class:`PolicyRun`.
     """
+    options = options or RunOptions()
+    steps, batch_size, resume, checkpoint_every, progress, where, stop_after = (
+        options.steps,
+        options.batch_size,
+        options.resume,
+        options.checkpoint_every,
+        options.progress,
+        options.where,
+        options.stop_after,
+    )
+    demos = demos or StoreOptions()
+    window, held_out, language, cache_dir = (
+        demos.window,
+        demos.held_out,
+        demos.language,
+        demos.cache_dir,
+    )
     started = time.perf_counter()
     run = setup_run(
         config,

@@ -25,17 +25,18 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from lifd.config import LifdConfig, apply_overrides
-from lifd.train.distributed import Dist, init_from_env
+from lifd.train.distributed import init_from_env
 from lifd.train.imagine import train_imagine
 from lifd.train.look import train_look
-from lifd.train.parts import LanguageChoice, setup_run
+from lifd.train.options import RunOptions, StoreOptions
+from lifd.train.parts import setup_run
 from lifd.train.policy import train_policy
 from lifd.train.teacher import train_teacher
 from lifd.train.windows import TrainData
@@ -65,17 +66,10 @@ def train_staged(
     store: str | os.PathLike[str],
     out_dir: str | os.PathLike[str],
     *,
-    steps: int | None = None,
     look_steps: int | None = None,
-    batch_size: int | None = None,
-    window: int | None = None,
     scene_steps: int = 4,
-    held_out: float = 0.2,
-    language: LanguageChoice = "minilm",
-    resume: bool = True,
-    checkpoint_every: int = 50,
-    progress: bool = True,
-    where: Dist | None = None,
+    options: RunOptions | None = None,
+    demos: StoreOptions | None = None,
 ) -> StagedRun:
     """Run the four stages one after another on a demo store; write ``report.json``.
 
@@ -83,29 +77,29 @@ def train_staged(
         config: the whole config.
         store: the demo store.
         out_dir: the run folder (each stage resumes in its subfolder).
-        steps: optimiser steps of the teacher, Imagine and policy stages (``train.steps``).
-        look_steps: steps of stage 1 (default ``steps``; 0 skips it: an unadapted E).
-        batch_size: per-step batch of every stage (``train.batch_size``).
-        window: T of the recurrent stages (``train.window``).
+        look_steps: steps of stage 1 (default: the other stages' steps; 0 skips it: an
+            unadapted E).
         scene_steps: J of the scenes the policy trains on.
-        held_out: fraction of episodes held out (the same split in every stage).
-        language: sentence encoder for ``e_L``.
-        resume: resume each stage in its folder.
-        checkpoint_every: steps between checkpoints.
-        progress: progress bars.
-        where: the process group (default :func:`init_from_env`); stages 1-2 run on rank 0
-            alone, the recurrent stages on every rank.
+        options: how every stage runs (`RunOptions`): ``steps`` of the teacher, Imagine and
+            policy stages (``train.steps``), the per-step batch, resume (each stage in its
+            folder), checkpoints, progress, and the process group (stages 1-2 run on rank 0
+            alone, the recurrent stages on every rank).
+        demos: how the demo store is read (`StoreOptions`; the same held-out split in every
+            stage; the caches default to ``<out_dir>/cache``).
 
     Returns:
         A :class:`StagedRun`.
     """
+    options = options or RunOptions()
+    demos = demos or StoreOptions()
+    steps, batch_size, where = options.steps, options.batch_size, options.where
     started = time.perf_counter()
     where = init_from_env() if where is None else where
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     steps = config.train.steps if steps is None else steps
     look_steps = steps if look_steps is None else look_steps
-    cache = out / "cache"
+    cache = out / "cache" if demos.cache_dir is None else Path(demos.cache_dir)
     stages: dict[str, Any] = {}
 
     encoder_path: Path | None = None
@@ -114,11 +108,7 @@ def train_staged(
             run = train_look(
                 config,
                 out / "look",
-                steps=look_steps,
-                batch_size=batch_size,
-                resume=resume,
-                checkpoint_every=checkpoint_every,
-                progress=progress,
+                options=replace(options, steps=look_steps, where=None, stop_after=None),
             )
             stages["look"] = {"seconds": run.seconds, "before": run.before, "after": run.after}
         where.barrier()
@@ -131,15 +121,15 @@ def train_staged(
         where=where,
         steps=steps,
         batch_size=batch_size,
-        window=window,
+        window=demos.window,
         encoder_path=encoder_path,
         teacher_path=None,
         with_teacher=False,
         cache_dir=cache,
-        language=language,
-        progress=progress,
+        language=demos.language,
+        progress=options.progress,
     ).caches
-    data = TrainData(caches.frames, held_out=held_out, seed=config.train.seed)
+    data = TrainData(caches.frames, held_out=demos.held_out, seed=config.train.seed)
     views = data.view_lst(caches.views)
     train_views = [views[int(e)] for e in data.train_episodes if int(e) in views]
     held_views = [views[int(e)] for e in data.held_out_episodes if int(e) in views]
@@ -150,11 +140,7 @@ def train_staged(
         trun = train_teacher(
             config,
             out / "teacher",
-            steps=steps,
-            batch_size=batch_size,
-            resume=resume,
-            checkpoint_every=checkpoint_every,
-            progress=progress,
+            options=replace(options, steps=steps, where=None, stop_after=None),
             pool=pool.to(where.device),
             held_out_pool=[held.to(where.device)],
         )
@@ -165,16 +151,8 @@ def train_staged(
     common: dict[str, Any] = {
         "encoder_path": encoder_path,
         "teacher_path": teacher_path,
-        "cache_dir": cache,
-        "steps": steps,
-        "batch_size": batch_size,
-        "window": window,
-        "held_out": held_out,
-        "language": language,
-        "resume": resume,
-        "checkpoint_every": checkpoint_every,
-        "progress": progress,
-        "where": where,
+        "options": replace(options, steps=steps, where=where),
+        "demos": replace(demos, cache_dir=cache),
     }
     runs: dict[str, Any] = {}
     film = config.ablation.film_only

@@ -37,6 +37,7 @@ from lifd.look.teacher import (
     sample_subsets,
 )
 from lifd.train.checkpoint import restore_training, save_training
+from lifd.train.options import RunOptions
 from lifd.train.parts import load_module
 from lifd.train.schedule import warmup_cosine
 
@@ -126,15 +127,11 @@ def train_teacher(
     out_dir: str | Path,
     *,
     encoder_path: str | Path | None = None,
-    steps: int | None = None,
-    batch_size: int | None = None,
     scenes: int = 64,
     held_out: int = 16,
-    resume: bool = True,
-    checkpoint_every: int = 50,
-    progress: bool = True,
     pool: Tensor | None = None,
     held_out_pool: Sequence[Tensor] | None = None,
+    options: RunOptions | None = None,
 ) -> TeacherRun:
     """Train A_phi on cached LST of multi-view scenes and write the run folder.
 
@@ -142,19 +139,25 @@ def train_teacher(
         config: the whole config (``teacher``, ``ablation.half_blind_teacher``, ``train``).
         out_dir: run folder; an existing run there is resumed when ``resume`` is True.
         encoder_path: ``encoder.safetensors`` of a stage-1 run; None uses an unadapted E.
-        steps: optimiser steps (default ``config.train.steps``).
-        batch_size: scenes per step (default ``config.train.batch_size``).
+        options: how the call runs (`RunOptions`: steps, batch, checkpoints, resume,
+            progress).
         scenes: training scenes in the pool (procedural, see :mod:`lifd.look.synthetic`).
         held_out: held-out scenes.
-        resume: continue from the newest checkpoint in ``out_dir``.
-        checkpoint_every: steps between checkpoints and log lines.
-        progress: show progress bars.
         pool: (S, V, N, d) pre-encoded training views instead of procedural scenes.
         held_out_pool: pre-encoded held-out views (one tensor (S, V, N, d)).
 
     Returns:
         A :class:`TeacherRun`.
     """
+    options = options or RunOptions()
+    options.refuse("train_teacher", "where", "stop_after", "evaluate")
+    steps, batch_size, resume, checkpoint_every, progress = (
+        options.steps,
+        options.batch_size,
+        options.resume,
+        options.checkpoint_every,
+        options.progress,
+    )
     started = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
