@@ -8,16 +8,16 @@ to tuples where the field asks for them, then checks every range, so an invalid 
 exist. Errors are :class:`lifd.errors.ConfigError` and name the field path (``imagine.alpha_min``).
 
 Three presets ship (:data:`PRESETS`): ``tiny`` (CPU: tests and the demo), ``base`` (one GPU; the
-defaults of DESIGN.md section 2, also what ``LifdConfig()`` gives) and ``paper`` (the VGGT-1B
+defaults of docs/design.md §2, also what ``LifdConfig()`` gives) and ``paper`` (the VGGT-1B
 backbone). Files are YAML or JSON; a file may name a ``preset`` and override only some fields::
 
     preset: tiny
     imagine:
       dit_depth: 3
 
-Comments beside the fields say where each default comes from: "paper" (lifd.tex), "DESIGN"
-(DESIGN.md, the project's reading of the paper), "VGGT" (the VGGT-1B architecture) or "ours" (the
-paper is silent and we chose).
+Comments beside the fields say where each default comes from: "paper" (the paper,
+docs/paper.md), "design" (docs/design.md, the project's reading of the paper), "VGGT" (the
+VGGT-1B architecture) or "ours" (the paper is silent and we chose).
 """
 
 from __future__ import annotations
@@ -250,7 +250,7 @@ class EncoderConfig(ConfigSection):
 
     SECTION: ClassVar[str] = "encoder"
 
-    # Side of the square RGB input in pixels (DESIGN: 224 for base; VGGT-1B trains at 518).
+    # Side of the square RGB input in pixels (design: 224 for base; VGGT-1B trains at 518).
     image_size: int = 224
     patch_size: int = 14
     # Backbone width C (VGGT-1B: 1024). The DPT and camera heads read 2C channels: VGGT
@@ -287,7 +287,7 @@ class EncoderConfig(ConfigSection):
     # Module-name suffixes inside ``aggregator`` (patch embedding and frame/global blocks) that
     # get adapters: the attention and MLP projections.
     lora_targets: tuple[str, ...] = ("attn.qkv", "attn.proj", "mlp.fc1", "mlp.fc2")
-    # d: LST width after the linear projection of the final patch tokens (DESIGN: 256). Every
+    # d: LST width after the linear projection of the final patch tokens (design: 256). Every
     # later stage (teacher, memory, DiT, slots) works at this width.
     lst_dim: int = 256
     # Encoder loss (paper eq. 9): weight of the track loss (ours, VGGT's 0.05), of the dense
@@ -371,10 +371,10 @@ class TeacherConfig(ConfigSection):
 
     SECTION: ClassVar[str] = "teacher"
 
-    # M: GST / teacher query count (DESIGN: 64). Fixed so the target size does not change with
+    # M: GST / teacher query count (design: 64). Fixed so the target size does not change with
     # the number of support views (paper section III-A).
     num_queries: int = 64
-    # L_agg: aggregator blocks, each cross- then self-attention (DESIGN: 4).
+    # L_agg: aggregator blocks, each cross- then self-attention (design: 4).
     depth: int = 4
     # Attention heads (ours); must divide encoder.lst_dim. The blocks are exactly eq. 12:
     # cross-attention then self-attention, each pre-norm with a residual, no feed-forward.
@@ -390,7 +390,7 @@ class TeacherConfig(ConfigSection):
     # (paper eq. 13).
     view_names: tuple[str, ...] = _VIEWS
     # EMA coefficient beta, scheduled from start to end by a cosine schedule (paper appendix B:
-    # [0.99, 0.999]; the cosine shape is DESIGN's reading).
+    # [0.99, 0.999]; the cosine shape is docs/design.md's reading).
     ema_beta_start: float = 0.99
     ema_beta_end: float = 0.999
 
@@ -437,10 +437,10 @@ class ImagineConfig(ConfigSection):
 
     SECTION: ClassVar[str] = "imagine"
 
-    # alpha(u) bounds; paper requires 0 <= alpha_min <= alpha_max <= 1 (DESIGN: 0.2, 0.8).
+    # alpha(u) bounds; paper requires 0 <= alpha_min <= alpha_max <= 1 (design: 0.2, 0.8).
     alpha_min: float = 0.2
     alpha_max: float = 0.8
-    # DiT depth / heads (DESIGN: 6 / 8). Blocks: AdaLN(u) self-attention, AGCA, feedforward.
+    # DiT depth / heads (design: 6 / 8). Blocks: AdaLN(u) self-attention, AGCA, feedforward.
     dit_depth: int = 6
     dit_heads: int = 8
     mlp_ratio: float = 4.0
@@ -452,13 +452,13 @@ class ImagineConfig(ConfigSection):
     # AGCA's keys know where each token sits (ours; 0 turns it off; see lifd.imagine.fusion).
     position_scale: float = 1.0
     # Condition dropout: with this probability C is replaced by a learned null condition
-    # (DESIGN: 0.1).
+    # (design: 0.1).
     p_drop: float = 0.1
-    # CFG weight w in v = v_c + w (v_c - v_u) (DESIGN: 1.5; 0 gives the conditional field).
+    # CFG weight w in v = v_c + w (v_c - v_u) (design: 1.5; 0 gives the conditional field).
     cfg_weight: float = 1.5
     # J: Euler steps from u = 0 to u = 1 at inference (paper: 50 by default; 35 and 20 timed).
     euler_steps: int = 50
-    # Sampling of the flow progress u during training (DESIGN: uniform on [0, 1] unless a
+    # Sampling of the flow progress u during training (design: uniform on [0, 1] unless a
     # config says otherwise; "logit_normal" is the offered alternative).
     u_sampling: Literal["uniform", "logit_normal"] = "uniform"
     # (u, X_0) draws per target and training step (ours): eq. 6's expectation over u and the
@@ -499,9 +499,9 @@ class FocusConfig(ConfigSection):
 
     SECTION: ClassVar[str] = "focus"
 
-    # K_s: number of slots (DESIGN: 8).
+    # K_s: number of slots (design: 8).
     num_slots: int = 8
-    # L_s: slot-attention iterations (DESIGN: 3).
+    # L_s: slot-attention iterations (design: 3).
     iterations: int = 3
     # epsilon_attn > 0 in the weighted mean of eq. 17 (ours: 1e-8, as Locatello et al.).
     eps_attn: float = 1e-8
@@ -531,16 +531,16 @@ class PolicyConfig(ConfigSection):
 
     # Hidden layer widths of the MLP (ours).
     hidden_sizes: tuple[int, ...] = (512, 512)
-    # UR5e action: TCP position (3) + rotation vector (3) + gripper opening (1) (DESIGN s. 8).
+    # UR5e action: TCP position (3) + rotation vector (3) + gripper opening (1) (docs/design.md §8).
     # MetaWorld uses 4 (delta xyz + gripper).
     action_dim: int = 7
     # UR5e proprioception: joint positions (6) + TCP pose (6) + gripper opening (1)
-    # (DESIGN s. 8). MetaWorld uses 4 (hand position + gripper state).
+    # (docs/design.md §8). MetaWorld uses 4 (hand position + gripper state).
     proprio_dim: int = 13
-    # e_L width: all-MiniLM-L6-v2 sentence embeddings, frozen and cached (DESIGN: 384).
+    # e_L width: all-MiniLM-L6-v2 sentence embeddings, frozen and cached (design: 384).
     language_dim: int = 384
     language_encoder: str = "all-MiniLM-L6-v2"
-    # lambda_tv >= 0: temporal-smoothness weight (DESIGN: 0.01).
+    # lambda_tv >= 0: temporal-smoothness weight (design: 0.01).
     lambda_tv: float = 0.01
     # How the network codes actions (ours; lifd.do.actions): "absolute" as the environment takes
     # them, or "tcp_relative" (UR5e): position relative to the TCP position found in the
@@ -582,7 +582,7 @@ class PolicyConfig(ConfigSection):
 
 @dataclass(frozen=True, kw_only=True)
 class AblationConfig(ConfigSection):
-    """The six ablation switches of paper Table II (DESIGN s. 3); all off is the full model.
+    """The six ablation switches of paper Table II (docs/design.md §3); all off is the full model.
 
     Combinations that leave a part with nothing to do are rejected: ``no_anchor`` with
     ``no_memory`` (AGCA would see neither the current view nor memory) and ``film_only`` with
@@ -619,7 +619,7 @@ class AblationConfig(ConfigSection):
 
 @dataclass(frozen=True, kw_only=True)
 class SciConfig(ConfigSection):
-    """Scene Contradiction Index protocol (paper eq. 19 and appendix B; DESIGN s. 4).
+    """Scene Contradiction Index protocol (paper eq. 19 and appendix B; docs/design.md §4).
 
     ``SCI = 1 - mean_{t > warmup} c_t``; the ROI-mask summary uses ``SCI_pre`` (mean over
     ``pre_steps``), ``Delta SCI_mask`` (mean over ``mask_steps`` minus ``SCI_pre``) and recovery,

@@ -1,6 +1,6 @@
 """A damaged store never loses committed episodes and never hands out unchecked bytes.
 
-Issue 21: a zero-filled, emptied, halved or altered ``commits.log`` used to make a read-only open
+A zero-filled, emptied, halved or altered ``commits.log`` used to make a read-only open
 show fewer episodes and the next writable open cut every segment down to the surviving records.
 Now both opens refuse (nothing on disk changes) and ``EpisodeStore.repair`` / ``lifd data
 repair`` rebuilds the log from the footers the segments carry. Damaged field bytes (a zero-filled

@@ -1,4 +1,4 @@
-"""Tests of lifd.data.dataset: the torch datasets over the episode store (issue 3).
+"""Tests of lifd.data.dataset: the torch datasets over the episode store.
 
 StepDataset: every step once, bit-identical, through DataLoader workers (fork and spawn), new
 episodes after refresh. WindowDataset: shapes, dtypes and content of the batches, per-batch seeds

@@ -1,4 +1,4 @@
-"""Tests of lifd.data.store: the on-disk episode store (issue 3).
+"""Tests of lifd.data.store: the on-disk episode store.
 
 Round trips for every dtype, commit visibility, crash-safe reopening, cross-process readers and
 the single-writer lock, window sampling, bad input (each rejected with its lifd.errors class and

@@ -1,4 +1,4 @@
-"""Tests of per-field compression in the on-disk episode store (issue 3).
+"""Tests of per-field compression in the on-disk episode store.
 
 Compressed fields round-trip bit-identical next to uncompressed ones, windows and single steps
 decode only what they need, a damaged or forged chunk is reported with its episode, field and

@@ -20,7 +20,7 @@ connection, or before the reply to that request type."""
 
 @dataclass(frozen=True)
 class FaultConfig:
-    """Fault injection switches (SPEC §10); the defaults inject nothing.
+    """Fault injection switches (docs/rtde.md §10); the defaults inject nothing.
 
     Attributes:
         reject_v2: answer V(2) with "not accepted" (clients must fall back to v1).

@@ -1,14 +1,14 @@
 """The simulated UR5e's network face: RTDE (30004), dashboard (29999), script ingest (30001-3).
 
 `SimServer` wraps a `Controller` and listens on 127.0.0.1 only (every port overridable; 0
-picks a free one, see `SimServer.ports`). What it does, per SPEC §4 and §10:
+picks a free one, see `SimServer.ports`). What it does, per docs/rtde.md §4 and §10:
 
 * RTDE: one independent session per connection, protocol v2 with v1 fallback, the
   controller version, text messages, output recipes (unknown names -> NOT_FOUND, frequency
   decimated from the controller tick, recipe id echoed), input recipes numbered 1..N per
   session in setup order (a field owned by another session -> IN_USE; ownership released on
   disconnect), start/pause, inputs applied at the next tick, EOF treated as pause + release.
-  Where real controllers are [unverified] (SPEC §13) the simulator is permissive: input
+  Where real controllers are [unverified] (docs/rtde.md §13) the simulator is permissive: input
   packages count before S, an O or I while started replaces the recipe, an output rate above
   the controller's is served at the controller's, and a malformed or unknown-id input package
   is answered with an error text message and ignored (the connection stays up).
