@@ -352,6 +352,21 @@ def test_metadata_integers_beyond_64_bits_are_not_silently_changed(tmp_path: Pat
         assert type(store.meta(0)["seed"]) is int
 
 
+@pytest.mark.parametrize(
+    "meta",
+    [{1: "a", "1": "b"}, {"task": "OM", "x": {True: 1, "true": 2}}, {"n": [{None: 0, "null": 1}]}],
+)
+def test_metadata_keys_json_would_merge_are_refused(tmp_path: Path, meta: dict[Any, Any]) -> None:
+    """Two keys written as the same JSON text would come back as one: refused, nothing written."""
+    with EpisodeStore.create(tmp_path / "s", [Field("x", "u8")]) as store:
+        with pytest.raises(InvalidInputError, match="same text"):
+            store.begin_episode(meta)
+        store.begin_episode({"1": "b"})
+        store.append({"x": np.uint8(0)})
+        store.end_episode()
+        assert store.meta(0) == {"1": "b"}
+
+
 def test_an_empty_store(tmp_path: Path) -> None:
     with EpisodeStore.create(tmp_path / "s", [Field("x", "f32", (2,))]) as store:
         assert len(store) == 0

@@ -718,12 +718,25 @@ def _schema_json(fields: Sequence[Field]) -> str:
 
 
 def _check_json_ints(value: object, where: str) -> None:
-    """Refuses integers the store's JSON cannot hold exactly (beyond 64 bits)."""
+    """Refuses what the store's JSON cannot give back as it was given.
+
+    Integers beyond 64 bits, and mapping keys that JSON would write as the same text (``1`` and
+    ``"1"``, ``True`` and ``"true"``), of which a reader would see only the last.
+    """
     if isinstance(value, bool):
         return
     if isinstance(value, int) and not -(2**63) <= value < 2**64:
         raise InvalidInputError(f"{where} = {value} does not fit in 64 bits; store it as a string")
     if isinstance(value, Mapping):
+        seen: dict[str, object] = {}
+        for k in value:
+            text = k if isinstance(k, str) else json.dumps(k)
+            if text in seen:
+                raise InvalidInputError(
+                    f"{where} has the keys {seen[text]!r} and {k!r}, which JSON writes as the "
+                    f"same text {text!r}: one of them would be lost; use one key"
+                )
+            seen[text] = k
         for k, v in value.items():
             _check_json_ints(v, f"{where}.{k}")
     elif isinstance(value, list | tuple):
