@@ -163,3 +163,9 @@ def test_failed_eval_keeps_an_existing_output_folder(tmp_path, capsys) -> None:
     out.mkdir()
     _error(capsys, ["eval", "--tasks", "OM,XX", "--out", str(out), "--quiet"])
     assert out.is_dir()
+
+
+def test_failed_diagnose_leaves_no_empty_output_folder(tmp_path, capsys) -> None:
+    out = tmp_path / "diagnose-out"
+    _error(capsys, ["diagnose", "occlusion", "--tasks", "OM,XX", "--out", str(out), "--quiet"])
+    assert not out.exists()

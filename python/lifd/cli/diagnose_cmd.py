@@ -12,9 +12,10 @@ where the scene is lost, `lifd.eval.probes`). Files go to ``<out>/<kind>.{png,md
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Any
 
-from lifd.cli.eval_cmd import add_run_arguments, parse_methods, run_settings
+from lifd.cli.eval_cmd import add_run_arguments, parse_methods, remove_empty_tree, run_settings
 from lifd.errors import ConfigError
 
 KINDS = (
@@ -63,7 +64,18 @@ def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action i
 
 
 def run(args: argparse.Namespace) -> int:
-    """Executes ``lifd diagnose``."""
+    """Executes ``lifd diagnose``; a run that fails leaves no empty ``--out`` folder behind."""
+    out = Path(args.out)
+    existed = out.exists()
+    try:
+        return _run(args)
+    except BaseException:
+        if not existed:
+            remove_empty_tree(out)
+        raise
+
+
+def _run(args: argparse.Namespace) -> int:
     from lifd.eval import diagnostics as dg
     from lifd.eval.latency import latency_sweep
     from lifd.eval.roi import roi_mask_diagnostic
