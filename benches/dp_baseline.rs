@@ -32,7 +32,7 @@ pub use stream::{Chunk, ChunkedStream, StreamConfig};
 use nalgebra::{UnitQuaternion, Vector3};
 
 use lifd_core::control::kinematics::{quaternion_to_rotvec, Pose};
-use lifd_core::{Error, Result};
+use lifd_core::{InputError, Result};
 
 /// Two waypoint times closer than this (seconds) are the same instant.
 const SAME_TIME: f64 = 1e-12;
@@ -60,9 +60,10 @@ impl SpeedLimits {
     fn validate(&self) -> Result<()> {
         for (name, v) in [("position", self.position), ("rotation", self.rotation)] {
             if !(v.is_finite() && v > 0.0) {
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "{name} speed limit must be positive and finite, got {v}"
-                )));
+                ))
+                .into());
             }
         }
         Ok(())
@@ -91,13 +92,14 @@ impl PoseKnot {
     /// A knot at time `t` from an RTDE pose.
     ///
     /// # Errors
-    /// [`Error::NonFinite`] for a non-finite `t` or pose component.
+    /// [`InputError::NonFinite`] for a non-finite `t` or pose component.
     pub fn new(t: f64, pose: &Pose) -> Result<Self> {
         if !t.is_finite() {
-            return Err(Error::NonFinite {
+            return Err(InputError::NonFinite {
                 name: "waypoint time".into(),
                 location: format!("value {t}"),
-            });
+            }
+            .into());
         }
         let iso = pose.to_isometry()?;
         Ok(Self {
@@ -130,7 +132,7 @@ impl PoseInterpolator {
     /// A trajectory holding `pose` from time `t` on, with segment speed caps `speeds`.
     ///
     /// # Errors
-    /// [`Error::NonFinite`] for a non-finite time or pose, [`Error::InvalidArgument`] for
+    /// [`InputError::NonFinite`] for a non-finite time or pose, [`InputError::InvalidArgument`] for
     /// non-positive speed caps.
     pub fn new(t: f64, pose: &Pose, speeds: SpeedLimits) -> Result<Self> {
         speeds.validate()?;
@@ -182,7 +184,7 @@ impl PoseInterpolator {
     /// the arrival time.
     ///
     /// # Errors
-    /// [`Error::NonFinite`] for non-finite input; the plan is then unchanged.
+    /// [`InputError::NonFinite`] for non-finite input; the plan is then unchanged.
     pub fn drive_to_waypoint(&mut self, pose: &Pose, time: f64, curr_time: f64) -> Result<f64> {
         let target = PoseKnot::new(time, pose)?;
         check_time(curr_time, "curr_time")?;
@@ -201,7 +203,7 @@ impl PoseInterpolator {
     /// time.
     ///
     /// # Errors
-    /// [`Error::NonFinite`] for non-finite input; the plan is then unchanged.
+    /// [`InputError::NonFinite`] for non-finite input; the plan is then unchanged.
     pub fn schedule_waypoint(
         &mut self,
         pose: &Pose,
@@ -268,9 +270,10 @@ fn check_time(t: f64, name: &str) -> Result<()> {
     if t.is_finite() {
         Ok(())
     } else {
-        Err(Error::NonFinite {
+        Err(InputError::NonFinite {
             name: name.into(),
             location: format!("value {t}"),
-        })
+        }
+        .into())
     }
 }

@@ -8,7 +8,7 @@ use nalgebra::{Isometry3, Translation3, Vector3};
 use super::{ChunkedStream, PoseInterpolator, SpeedLimits, StreamConfig};
 use lifd_core::control::kinematics::{Joints, Kinematics, Pose};
 use lifd_core::control::trajectory::{JointLimits, JointState, Schedule, Streamer};
-use lifd_core::{Error, Result};
+use lifd_core::{InputError, Result};
 
 /// A chunk counts as received at a tick at most this much before its time (rounding of
 /// `k * dt` against `issued_at`).
@@ -59,10 +59,11 @@ impl MotionBench {
 
     fn ticks(&self) -> Result<usize> {
         if !(self.dt.is_finite() && self.dt > 0.0) {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "consumer period dt must be positive and finite, got {}",
                 self.dt
-            )));
+            ))
+            .into());
         }
         Ok((self.stream.duration / self.dt).round() as usize)
     }
@@ -117,10 +118,11 @@ impl MotionMetrics {
     ) -> Result<Self> {
         let first = times.partition_point(|&t| t < from);
         if values.len() < first + 4 {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "{} commands leave fewer than 4 after {from} s",
                 values.len()
-            )));
+            ))
+            .into());
         }
         let diff = |order: usize, i: usize| -> f64 {
             // Backward difference of the given order ending at sample i, scaled by dt^order.

@@ -5,7 +5,7 @@
 use nalgebra::Vector3;
 
 use lifd_core::control::kinematics::Pose;
-use lifd_core::{Error, Result};
+use lifd_core::{InputError, Result};
 
 /// The parameters of a [`ChunkedStream`] (times in seconds, lengths in metres).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -70,24 +70,27 @@ impl StreamConfig {
         ];
         for (name, v) in positive {
             if !(v.is_finite() && v > 0.0) {
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "stream {name} must be positive and finite, got {v}"
-                )));
+                ))
+                .into());
             }
         }
         for (name, v) in non_negative {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "stream {name} must be finite and >= 0, got {v}"
-                )));
+                ))
+                .into());
             }
         }
         if self.steps_per_inference == 0 || self.horizon < self.steps_per_inference {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "a chunk of {} actions cannot cover {} steps per inference (need horizon >= \
                  steps_per_inference >= 1)",
                 self.horizon, self.steps_per_inference
-            )));
+            ))
+            .into());
         }
         Ok(())
     }
@@ -123,7 +126,8 @@ impl ChunkedStream {
     /// chunks falls on bitwise-equal times.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] or [`Error::NonFinite`] for bad parameters or start pose.
+    /// [`InputError::InvalidArgument`] or [`InputError::NonFinite`] for bad parameters or start
+    /// pose.
     pub fn new(config: StreamConfig, start: &Pose) -> Result<Self> {
         config.validate()?;
         start.to_isometry()?;

@@ -7,6 +7,7 @@ use nalgebra::Vector3;
 
 use super::*;
 use lifd_core::control::trajectory::{JointLimits, JointState, DOF};
+use lifd_core::Error;
 
 /// Checks a sampled stream against the limits, from the reported states and from finite
 /// differences of the positions alone (the core's trajectory tests check their streams the same
@@ -156,7 +157,7 @@ fn bad_input_is_rejected_and_keeps_the_plan() {
     let nan = Pose::new([f64::NAN, 0.0, 0.0], [0.0; 3]);
     assert!(matches!(
         p.schedule_waypoint(&nan, 2.0, 0.1, None),
-        Err(Error::NonFinite { .. })
+        Err(Error::Input(InputError::NonFinite { .. }))
     ));
     assert!(p
         .schedule_waypoint(&at(0.2), f64::INFINITY, 0.1, None)

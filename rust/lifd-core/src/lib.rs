@@ -12,4 +12,4 @@ pub mod error;
 pub mod pool;
 pub mod sci;
 
-pub use error::{Error, Result};
+pub use error::{Error, InputError, Result, RobotError, StoreError};

@@ -4,7 +4,7 @@
 //! (`lifd.envs.ur5e.ik`): it drives the gripper site of the simulated body itself.
 
 use lifd_core::control::kinematics::{self, Pose};
-use lifd_core::Error;
+use lifd_core::InputError;
 use pyo3::prelude::*;
 
 use crate::errors::raise;
@@ -12,10 +12,11 @@ use crate::errors::raise;
 fn finite(name: &str, values: &[f64; 6]) -> PyResult<()> {
     match values.iter().position(|v| !v.is_finite()) {
         None => Ok(()),
-        Some(i) => raise(Err(Error::NonFinite {
+        Some(i) => raise(Err(InputError::NonFinite {
             name: name.into(),
             location: format!("element {i}"),
-        })),
+        }
+        .into())),
     }
 }
 

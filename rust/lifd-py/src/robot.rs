@@ -1,6 +1,8 @@
 //! The real-time UR5e control loop for Python (use lifd.control.robot.UR5eController): a
 //! handle on the Rust loop thread. Blocking calls (connect, rearm, close) release the GIL; the
-//! loop itself never takes it.
+//! loop itself never takes it. Errors go through the one table in `errors.rs`: connection
+//! trouble raises `lifd.errors.RobotConnectionError`, faults and a closed loop
+//! `RobotFaultError`, bad input the `InvalidInputError` family.
 
 use std::collections::HashMap;
 
@@ -9,27 +11,9 @@ use lifd_core::control::looper::targets::{self, TargetFrame, Workspace};
 use lifd_core::control::looper::{LoopConfig, RobotLoop, TickRecord};
 use lifd_core::control::script::ScriptConfig;
 use lifd_core::control::trajectory::JointLimits;
-use lifd_core::Error;
-use pyo3::import_exception;
 use pyo3::prelude::*;
 
 use crate::errors::raise;
-
-import_exception!(lifd.control.robot, RobotConnectionError);
-import_exception!(lifd.control.robot, RobotFaultError);
-
-/// Connection trouble and faults get the robot's own exception classes; bad input the usual
-/// `lifd.errors` ones.
-fn robot_raise<T>(r: lifd_core::Result<T>) -> PyResult<T> {
-    match r {
-        Ok(v) => Ok(v),
-        Err(e @ (Error::Io { .. } | Error::Protocol(_))) => {
-            Err(RobotConnectionError::new_err(e.to_string()))
-        }
-        Err(e @ Error::State(_)) => Err(RobotFaultError::new_err(e.to_string())),
-        Err(e) => raise(Err(e)),
-    }
-}
 
 fn frame_of(name: &str) -> PyResult<TargetFrame> {
     raise(TargetFrame::parse(name))
@@ -119,7 +103,7 @@ impl PyRobotLoop {
         };
         raise(cfg.validate())?;
         let now: f64 = py.import("time")?.call_method0("monotonic")?.extract()?;
-        let inner = py.detach(|| robot_raise(RobotLoop::connect(cfg, now)))?;
+        let inner = py.detach(|| raise(RobotLoop::connect(cfg, now)))?;
         Ok(Self { inner })
     }
 
@@ -129,7 +113,7 @@ impl PyRobotLoop {
     #[pyo3(signature = (target, duration, frame = "tcp"))]
     fn servo(&self, target: [f64; 6], duration: f64, frame: &str) -> PyResult<()> {
         let frame = frame_of(frame)?;
-        robot_raise(self.inner.servo(&target, frame, duration))
+        raise(self.inner.servo(&target, frame, duration))
     }
 
     /// Reach target at host monotonic time t (time.monotonic() seconds); a time not in the
@@ -137,19 +121,19 @@ impl PyRobotLoop {
     #[pyo3(signature = (target, t, frame = "tcp"))]
     fn schedule_waypoint(&self, target: [f64; 6], t: f64, frame: &str) -> PyResult<()> {
         let frame = frame_of(frame)?;
-        robot_raise(self.inner.schedule_waypoint(&target, frame, t))
+        raise(self.inner.schedule_waypoint(&target, frame, t))
     }
 
     /// Decelerate within the limits and hold; the plan is dropped.
     fn stop_motion(&self) -> PyResult<()> {
-        robot_raise(self.inner.stop_motion())
+        raise(self.inner.stop_motion())
     }
 
     /// The joints a target converts to (checks included), without moving.
     #[pyo3(signature = (target, frame = "tcp"))]
     fn resolve(&self, target: [f64; 6], frame: &str) -> PyResult<[f64; 6]> {
         let frame = frame_of(frame)?;
-        robot_raise(self.inner.resolve(&target, frame))
+        raise(self.inner.resolve(&target, frame))
     }
 
     /// The newest tick as a dict (see UR5eController.state).
@@ -218,12 +202,12 @@ impl PyRobotLoop {
     /// Clear a fault once the robot is ready again (resumes or restarts the program).
     #[pyo3(signature = (timeout = 5.0))]
     fn rearm(&self, py: Python<'_>, timeout: f64) -> PyResult<()> {
-        py.detach(|| robot_raise(self.inner.rearm(timeout)))
+        py.detach(|| raise(self.inner.rearm(timeout)))
     }
 
     /// Brake, stop the program, pause the stream and disconnect (idempotent).
     fn close(&self, py: Python<'_>) -> PyResult<()> {
-        py.detach(|| robot_raise(self.inner.close()))
+        py.detach(|| raise(self.inner.close()))
     }
 
     /// Whether close() ran.

@@ -98,7 +98,12 @@ fn setup(direction: Direction, recipe_id: Option<u8>, types: &str) {
         assert_eq!(recipe.types_list(), types);
     } else if all_typed && (direction == Direction::Output || recipe_id.is_some()) {
         // Only the package-size or name-list limits can refuse a fully typed reply.
-        assert!(matches!(result, Err(lifd_core::Error::InvalidArgument(_))));
+        assert!(matches!(
+            result,
+            Err(lifd_core::Error::Input(
+                lifd_core::InputError::InvalidArgument(_)
+            ))
+        ));
     }
     let _ = Recipe::from_setup_reply(
         direction,

@@ -6,7 +6,7 @@ use std::collections::VecDeque;
 
 use super::schema::Schema;
 use super::source::Source;
-use crate::{Error, Result};
+use crate::{Error, InputError, Result, StoreError};
 
 #[derive(Debug)]
 struct Episode {
@@ -29,12 +29,13 @@ impl MemoryStore {
     /// An empty store that keeps at most `capacity` committed episodes.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] for a zero capacity.
+    /// [`InputError::InvalidArgument`] for a zero capacity.
     pub fn new(schema: Schema, capacity: usize) -> Result<Self> {
         if capacity == 0 {
-            return Err(Error::InvalidArgument(
+            return Err(InputError::InvalidArgument(
                 "capacity must be at least one episode".into(),
-            ));
+            )
+            .into());
         }
         Ok(Self {
             schema,
@@ -61,29 +62,30 @@ impl MemoryStore {
     /// Metadata of episode `i`.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] when `i` is out of range.
+    /// [`InputError::InvalidArgument`] when `i` is out of range.
     pub fn meta(&self, i: usize) -> Result<&serde_json::Value> {
         self.get(i).map(|e| &e.meta)
     }
 
     fn get(&self, i: usize) -> Result<&Episode> {
         self.episodes.get(i).ok_or_else(|| {
-            Error::InvalidArgument(format!(
+            Error::Input(InputError::InvalidArgument(format!(
                 "episode index {i} is out of range; the store holds {} episodes",
                 self.episodes.len()
-            ))
+            )))
         })
     }
 
     /// Starts an episode.
     ///
     /// # Errors
-    /// [`Error::State`] when one is already open.
+    /// [`StoreError::State`] when one is already open.
     pub fn begin_episode(&mut self, meta: serde_json::Value) -> Result<()> {
         if self.open.is_some() {
-            return Err(Error::State(
+            return Err(StoreError::State(
                 "an episode is already open; end_episode() or abort_episode() first".into(),
-            ));
+            )
+            .into());
         }
         let data = vec![Vec::new(); self.schema.fields.len()];
         self.open = Some(Episode {
@@ -103,7 +105,9 @@ impl MemoryStore {
         let first = self.open.as_ref().map(|o| o.steps);
         self.schema.check_steps(fields, steps, first)?;
         let open = self.open.as_mut().ok_or_else(|| {
-            Error::State("append outside an episode; call begin_episode(meta) first".into())
+            Error::Store(StoreError::State(
+                "append outside an episode; call begin_episode(meta) first".into(),
+            ))
         })?;
         for (buf, bytes) in open.data.iter_mut().zip(fields) {
             buf.extend_from_slice(bytes);
@@ -116,16 +120,17 @@ impl MemoryStore {
     /// episode's index among those kept.
     ///
     /// # Errors
-    /// [`Error::State`] outside an episode or for an episode without steps.
+    /// [`StoreError::State`] outside an episode or for an episode without steps.
     pub fn end_episode(&mut self) -> Result<u64> {
         let Some(open) = self.open.take() else {
-            return Err(Error::State("end_episode without begin_episode".into()));
+            return Err(StoreError::State("end_episode without begin_episode".into()).into());
         };
         if open.steps == 0 {
             self.open = Some(open);
-            return Err(Error::State(
+            return Err(StoreError::State(
                 "the open episode has no steps; append at least one, or abort_episode()".into(),
-            ));
+            )
+            .into());
         }
         self.episodes.push_back(open);
         while self.episodes.len() > self.capacity {
@@ -138,12 +143,13 @@ impl MemoryStore {
     /// Drops the open episode.
     ///
     /// # Errors
-    /// [`Error::State`] outside an episode.
+    /// [`StoreError::State`] outside an episode.
     pub fn abort_episode(&mut self) -> Result<()> {
-        self.open
-            .take()
-            .map(|_| ())
-            .ok_or_else(|| Error::State("abort_episode without begin_episode".into()))
+        self.open.take().map(|_| ()).ok_or_else(|| {
+            Error::Store(StoreError::State(
+                "abort_episode without begin_episode".into(),
+            ))
+        })
     }
 
     /// Whether an episode is open.
@@ -165,22 +171,23 @@ impl Source for MemoryStore {
     fn read(&self, i: usize, f: usize, start: u64, steps: u64, out: &mut [u8]) -> Result<()> {
         let e = self.get(i)?;
         let field = self.schema.fields.get(f).ok_or_else(|| {
-            Error::InvalidArgument(format!(
+            Error::Input(InputError::InvalidArgument(format!(
                 "field index {f} is out of range; the store has {} fields",
                 self.schema.fields.len()
-            ))
+            )))
         })?;
         let step = field.step_bytes();
         let fits = start
             .checked_add(steps)
             .is_some_and(|end| end <= e.steps && out.len() as u64 == steps * step as u64);
         if !fits {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "steps {start}..{} of episode {i} (length {}) into {} bytes",
                 start.saturating_add(steps),
                 e.steps,
                 out.len()
-            )));
+            ))
+            .into());
         }
         let at = start as usize * step;
         out.copy_from_slice(&e.data[f][at..at + out.len()]);
@@ -224,7 +231,10 @@ mod tests {
     fn misuse_is_refused() {
         assert!(MemoryStore::new(store(1).schema.clone(), 0).is_err());
         let mut s = store(1);
-        assert!(matches!(s.append(&[&[1, 2]], 1), Err(Error::State(_))));
+        assert!(matches!(
+            s.append(&[&[1, 2]], 1),
+            Err(Error::Store(StoreError::State(_)))
+        ));
         s.begin_episode(serde_json::json!({})).unwrap();
         assert!(s.end_episode().is_err());
         assert!(s.append(&[&[1]], 1).is_err());

@@ -3,7 +3,7 @@
 use rayon::prelude::*;
 
 use super::source::Source;
-use crate::{Error, Result};
+use crate::{Error, InputError, Result};
 
 /// A small, fast, seedable generator (`SplitMix64`): reproducible windows from a seed without a
 /// dependency.
@@ -57,13 +57,15 @@ pub struct WindowSpec {
 /// episode and first step (negative when padded).
 ///
 /// # Errors
-/// [`Error::InvalidArgument`] for an empty batch, `T = 0`, or no episode that can hold a window.
+/// [`InputError::InvalidArgument`] for an empty batch, `T = 0`, or no episode that can hold a
+/// window.
 pub fn draw(lengths: &[u64], spec: WindowSpec, rng: &mut Rng) -> Result<(Vec<u64>, Vec<i64>)> {
     if spec.batch == 0 || spec.length == 0 {
-        return Err(Error::InvalidArgument(format!(
+        return Err(InputError::InvalidArgument(format!(
             "batch ({}) and window length ({}) must both be positive",
             spec.batch, spec.length
-        )));
+        ))
+        .into());
     }
     // Number of windows each episode offers: with padding one per step (the window's last
     // step), without it one per start that fits.
@@ -79,12 +81,13 @@ pub fn draw(lengths: &[u64], spec: WindowSpec, rng: &mut Rng) -> Result<(Vec<u64
         .collect();
     let total: u64 = room.iter().sum();
     if total == 0 {
-        return Err(Error::InvalidArgument(format!(
+        return Err(InputError::InvalidArgument(format!(
             "no episode holds a window of {} steps (longest has {}); use pad=True or a shorter \
              window",
             spec.length,
             lengths.iter().max().copied().unwrap_or(0)
-        )));
+        ))
+        .into());
     }
     let eligible: Vec<usize> = (0..room.len()).filter(|&e| room[e] > 0).collect();
     let mut prefix = Vec::with_capacity(room.len() + 1);
@@ -120,8 +123,8 @@ pub fn draw(lengths: &[u64], spec: WindowSpec, rng: &mut Rng) -> Result<(Vec<u64
 /// Windows are read in parallel.
 ///
 /// # Errors
-/// [`Error::InvalidArgument`] for mismatched buffer sizes or an episode index out of range,
-/// [`Error::Io`] for a failed read.
+/// [`InputError::InvalidArgument`] for mismatched buffer sizes or an episode index out of range,
+/// [`StoreError::Io`](crate::StoreError::Io) for a failed read.
 pub fn gather<S: Source + ?Sized>(
     store: &S,
     f: usize,
@@ -137,14 +140,15 @@ pub fn gather<S: Source + ?Sized>(
         || out.len() != episodes.len() * t * step
         || valid.len() != episodes.len() * t
     {
-        return Err(Error::InvalidArgument(format!(
+        return Err(InputError::InvalidArgument(format!(
             "{} episodes, {} starts, {} output bytes and {} flags for windows of {t} steps of \
              {step} bytes do not fit together",
             episodes.len(),
             starts.len(),
             out.len(),
             valid.len()
-        )));
+        ))
+        .into());
     }
     crate::pool::install_io(|| gather_windows(store, f, (episodes, starts), t, step, out, valid))
 }
@@ -164,10 +168,10 @@ fn gather_windows<S: Source + ?Sized>(
         .zip(episodes.par_iter().zip(starts.par_iter()))
         .try_for_each(|((window, flags), (&e, &s))| {
             let len = *lengths.get(e as usize).ok_or_else(|| {
-                Error::InvalidArgument(format!(
+                Error::Input(InputError::InvalidArgument(format!(
                     "episode index {e} is out of range; the store has {} episodes",
                     lengths.len()
-                ))
+                )))
             })? as i64;
             let lo = s.max(0);
             let hi = (s + t as i64).min(len);

@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::{Error, Result};
+use crate::{Error, InputError, Result, StoreError};
 
 /// Element type of a field.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -53,7 +53,7 @@ impl DType {
     /// Parses a short name (`"u8"`, `"f32"`, ...).
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] listing the valid names.
+    /// [`InputError::InvalidArgument`] listing the valid names.
     pub fn parse(name: &str) -> Result<Self> {
         Ok(match name {
             "u8" => Self::U8,
@@ -64,9 +64,10 @@ impl DType {
             "f64" => Self::F64,
             "bool" => Self::Bool,
             _ => {
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "unknown dtype {name:?}; use one of u8, i32, i64, f16, f32, f64, bool"
-                )))
+                ))
+                .into())
             }
         })
     }
@@ -107,14 +108,15 @@ impl Compression {
     /// Parses a codec name (`"none"` or `"lz4"`).
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] listing the valid names.
+    /// [`InputError::InvalidArgument`] listing the valid names.
     pub fn parse(name: &str) -> Result<Self> {
         match name {
             "none" => Ok(Self::None),
             "lz4" => Ok(Self::Lz4),
-            _ => Err(Error::InvalidArgument(format!(
+            _ => Err(InputError::InvalidArgument(format!(
                 "unknown compression {name:?}; use \"lz4\" or none"
-            ))),
+            ))
+            .into()),
         }
     }
 
@@ -170,13 +172,14 @@ impl Schema {
     /// Builds and checks a schema.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] for no fields, an empty, duplicate or non-`[A-Za-z0-9_]` name,
-    /// a zero-sized dimension, a step too large to address, or `allow_nan` on a non-float field.
+    /// [`InputError::InvalidArgument`] for no fields, an empty, duplicate or non-`[A-Za-z0-9_]`
+    /// name, a zero-sized dimension, a step too large to address, or `allow_nan` on a non-float
+    /// field.
     pub fn new(fields: Vec<Field>) -> Result<Self> {
         if fields.is_empty() {
-            return Err(Error::InvalidArgument(
-                "a schema needs at least one field".into(),
-            ));
+            return Err(
+                InputError::InvalidArgument("a schema needs at least one field".into()).into(),
+            );
         }
         for (i, f) in fields.iter().enumerate() {
             let valid = !f.name.is_empty()
@@ -185,22 +188,25 @@ impl Schema {
                     .bytes()
                     .all(|b| b.is_ascii_alphanumeric() || b == b'_');
             if !valid {
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "field name {:?} must be 1-64 characters of A-Z, a-z, 0-9 or _",
                     f.name
-                )));
+                ))
+                .into());
             }
             if fields[..i].iter().any(|g| g.name == f.name) {
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "field {:?} appears twice",
                     f.name
-                )));
+                ))
+                .into());
             }
             if f.shape.contains(&0) {
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "field {:?} has a zero-sized dimension in shape {:?}",
                     f.name, f.shape
-                )));
+                ))
+                .into());
             }
             let bytes = f
                 .shape
@@ -208,24 +214,27 @@ impl Schema {
                 .try_fold(f.dtype.size(), |acc, &d| acc.checked_mul(d))
                 .filter(|&b| isize::try_from(b).is_ok());
             let Some(bytes) = bytes else {
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "field {:?}: one step of shape {:?} is too large to address",
                     f.name, f.shape
-                )));
+                ))
+                .into());
             };
             if !f.compression.is_none() && bytes > MAX_COMPRESSED_STEP {
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "field {:?}: a compressed step may hold at most {MAX_COMPRESSED_STEP} bytes, \
                      this one holds {bytes}",
                     f.name
-                )));
+                ))
+                .into());
             }
             if f.allow_nan && !f.dtype.is_float() {
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "field {:?} is {}; allow_nan only applies to float fields",
                     f.name,
                     f.dtype.name()
-                )));
+                ))
+                .into());
             }
         }
         let version = if fields.iter().all(|f| f.compression.is_none()) {
@@ -240,21 +249,24 @@ impl Schema {
     /// version-1 schema may not compress (a version-2 one may, and need not).
     ///
     /// # Errors
-    /// [`Error::SchemaMismatch`] for a version this code does not read, [`Error::InvalidArgument`]
-    /// for fields [`Schema::new`] rejects or compression in a version-1 schema.
+    /// [`StoreError::SchemaMismatch`] for a version this code does not read,
+    /// [`InputError::InvalidArgument`] for fields [`Schema::new`] rejects or compression in a
+    /// version-1 schema.
     pub fn check_stored(self) -> Result<Self> {
         if !(1..=2).contains(&self.version) {
-            return Err(Error::SchemaMismatch(format!(
+            return Err(StoreError::SchemaMismatch(format!(
                 "format version {}; this lifd reads versions 1 and 2",
                 self.version
-            )));
+            ))
+            .into());
         }
         let checked = Self::new(self.fields)?;
         if checked.version > self.version {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "it says format version {} but compresses a field (version {})",
                 self.version, checked.version
-            )));
+            ))
+            .into());
         }
         Ok(Self {
             version: self.version,
@@ -265,16 +277,16 @@ impl Schema {
     /// Index of the field called `name`.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] naming the unknown field and listing the known ones.
+    /// [`InputError::InvalidArgument`] naming the unknown field and listing the known ones.
     pub fn index_of(&self, name: &str) -> Result<usize> {
         self.fields
             .iter()
             .position(|f| f.name == name)
             .ok_or_else(|| {
                 let known: Vec<&str> = self.fields.iter().map(|f| f.name.as_str()).collect();
-                Error::InvalidArgument(format!(
+                Error::Input(InputError::InvalidArgument(format!(
                     "no field {name:?} in this store; fields: {known:?}"
-                ))
+                )))
             })
     }
 }
@@ -289,24 +301,26 @@ impl Schema {
     /// (the depth of a ray that hits nothing, an open joint limit), not the absence of one.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] naming the field for a wrong count or length,
-    /// [`Error::NonFinite`] naming the field and step for a NaN the field forbids.
+    /// [`InputError::InvalidArgument`] naming the field for a wrong count or length,
+    /// [`InputError::NonFinite`] naming the field and step for a NaN the field forbids.
     pub fn check_steps(&self, fields: &[&[u8]], steps: u64, first: Option<u64>) -> Result<()> {
         if fields.len() != self.fields.len() {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "got {} fields, the schema has {}",
                 fields.len(),
                 self.fields.len()
-            )));
+            ))
+            .into());
         }
         for (f, bytes) in self.fields.iter().zip(fields) {
             let want = steps * f.step_bytes() as u64;
             if bytes.len() as u64 != want {
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "field {:?}: {} bytes for {steps} steps, expected {want}",
                     f.name,
                     bytes.len()
-                )));
+                ))
+                .into());
             }
             if f.allow_nan {
                 continue;
@@ -317,13 +331,14 @@ impl Schema {
                     Some(first) => format!("episode step {}", first + k as u64),
                     None => format!("step {k} of the call"),
                 };
-                return Err(Error::NonFinite {
+                return Err(InputError::NonFinite {
                     name: format!("field {:?}", f.name),
                     location: format!(
                         "{at}: NaN, which its schema forbids (declare allow_nan=True to store \
                          NaN, e.g. as a missing value; infinities are always accepted)"
                     ),
-                });
+                }
+                .into());
             }
         }
         Ok(())

@@ -18,7 +18,7 @@ use super::log::{
 };
 use super::schema::{Compression, Schema};
 use super::source::Source;
-use crate::{Error, Result};
+use crate::{Error, InputError, Result, StoreError};
 
 const SCHEMA_FILE: &str = "schema.json";
 const LOG_FILE: &str = "commits.log";
@@ -47,9 +47,11 @@ thread_local! {
 fn io(path: &Path, what: &str) -> impl FnOnce(std::io::Error) -> Error {
     let path = path.display().to_string();
     let what = what.to_owned();
-    move |e| Error::Io {
-        path,
-        message: format!("{what}: {e}"),
+    move |e| {
+        Error::Store(StoreError::Io {
+            path,
+            message: format!("{what}: {e}"),
+        })
     }
 }
 
@@ -246,10 +248,12 @@ pub struct RepairReport {
 /// that passed its checksum but does not fit the schema (a writer bug, or a forged log) is
 /// refused here, so reads never index past a table or trust a chunk larger than a step.
 fn index_record(schema: &Schema, r: &Record) -> Result<Vec<Vec<u64>>> {
-    let corrupt = |field: &str, detail: String| Error::Corrupt {
-        episode: r.episode,
-        field: field.into(),
-        detail,
+    let corrupt = |field: &str, detail: String| {
+        Error::Store(StoreError::Corrupt {
+            episode: r.episode,
+            field: field.into(),
+            detail,
+        })
     };
     if r.extents.len() != schema.fields.len() {
         return Err(corrupt(
@@ -363,15 +367,17 @@ impl Store {
     /// for writing.
     ///
     /// # Errors
-    /// [`Error::State`] when `dir` holds anything, [`Error::Io`] when it cannot be created.
+    /// [`StoreError::State`] when `dir` holds anything, [`StoreError::Io`] when it cannot be
+    /// created.
     pub fn create(dir: &Path, schema: Schema) -> Result<Self> {
         if dir.exists() {
             let mut entries = fs::read_dir(dir).map_err(io(dir, "reading the directory"))?;
             if entries.next().is_some() {
-                return Err(Error::State(format!(
+                return Err(StoreError::State(format!(
                     "{} already exists and is not empty; open it instead, or pick a new path",
                     dir.display()
-                )));
+                ))
+                .into());
             }
         }
         fs::create_dir_all(dir).map_err(io(dir, "creating the store directory"))?;
@@ -399,14 +405,14 @@ impl Store {
     ///
     /// A log and segments that disagree by more than one interrupted writer can leave (a
     /// zeroed, emptied, cut or altered log, junk after it, whole episodes past the last
-    /// record) are refused in both modes with [`Error::Damaged`]: nothing is cut, and
+    /// record) are refused in both modes with [`StoreError::Damaged`]: nothing is cut, and
     /// [`Store::repair`] rebuilds the log from the segments.
     ///
     /// # Errors
-    /// [`Error::Io`] when `dir` is not a store, [`Error::Damaged`] for a damaged schema, a
-    /// missing segment or a damaged log, [`Error::Corrupt`] for a record that does not fit the
-    /// schema or (writable) a truncated segment, [`Error::State`] when another process holds
-    /// the writer's lock.
+    /// [`StoreError::Io`] when `dir` is not a store, [`StoreError::Damaged`] for a damaged schema,
+    /// a missing segment or a damaged log, [`StoreError::Corrupt`] for a record that does not fit
+    /// the schema or (writable) a truncated segment, [`StoreError::State`] when another process
+    /// holds the writer's lock.
     pub fn open(dir: &Path, writable: bool) -> Result<Self> {
         let mut store = Self::open_files(dir)?;
         if writable {
@@ -424,17 +430,21 @@ impl Store {
             &schema_path,
             "reading the schema (is this an episode store?)",
         ))?;
-        let invalid = |e: &dyn std::fmt::Display| Error::Damaged {
-            path: schema_path.display().to_string(),
-            detail: format!(
-                "the schema is not valid ({e}); it is written once, at creation, so the file \
+        let invalid = |e: &dyn std::fmt::Display| {
+            Error::Store(StoreError::Damaged {
+                path: schema_path.display().to_string(),
+                detail: format!(
+                    "the schema is not valid ({e}); it is written once, at creation, so the file \
                  was damaged or edited: restore it from a copy of the store, or rewrite it by \
                  hand from the fields the store was created with"
-            ),
+                ),
+            })
         };
         let schema: Schema = serde_json::from_slice(&text).map_err(|e| invalid(&e))?;
         let schema = schema.check_stored().map_err(|e| match e {
-            Error::SchemaMismatch(m) => Error::SchemaMismatch(format!("{} is {m}", dir.display())),
+            Error::Store(StoreError::SchemaMismatch(m)) => Error::Store(
+                StoreError::SchemaMismatch(format!("{} is {m}", dir.display())),
+            ),
             other => invalid(&other),
         })?;
         let mut segments = Vec::with_capacity(schema.fields.len());
@@ -442,14 +452,14 @@ impl Store {
             let p = dir.join(format!("{}.seg", f.name));
             let seg = File::open(&p).map_err(|e| {
                 if e.kind() == ErrorKind::NotFound {
-                    Error::Damaged {
+                    Error::Store(StoreError::Damaged {
                         path: p.display().to_string(),
                         detail: format!(
                             "the segment of field {:?} is missing (the schema lists it); \
                              restore it from a copy of the store",
                             f.name
                         ),
-                    }
+                    })
                 } else {
                     io(&p, "opening a segment")(e)
                 }
@@ -472,14 +482,14 @@ impl Store {
         let log_path = self.dir.join(LOG_FILE);
         fs::read(&log_path).map_err(|e| {
             if e.kind() == ErrorKind::NotFound {
-                Error::Damaged {
+                Error::Store(StoreError::Damaged {
                     path: log_path.display().to_string(),
                     detail: format!(
                         "the commit log is missing; run `lifd data repair {}` to rebuild it \
                          from the segments",
                         self.dir.display()
                     ),
-                }
+                })
             } else {
                 io(&log_path, "reading the commit log")(e)
             }
@@ -524,7 +534,7 @@ impl Store {
         }
     }
 
-    /// A [`Error::Damaged`] for the commit log, with what was found and how to recover.
+    /// A [`StoreError::Damaged`] for the commit log, with what was found and how to recover.
     fn damaged(&self, log_len: usize, s: &Survey, sizes: &[u64], what: &str) -> Error {
         let segs: Vec<String> = self
             .schema
@@ -533,7 +543,7 @@ impl Store {
             .zip(sizes.iter().zip(&s.ends))
             .map(|(f, (have, end))| format!("{}.seg {have} (records cover {end})", f.name))
             .collect();
-        Error::Damaged {
+        Error::Store(StoreError::Damaged {
             path: self.dir.join(LOG_FILE).display().to_string(),
             detail: format!(
                 "the commit log is damaged: {what}. Found: the log is {log_len} bytes, of which \
@@ -546,7 +556,7 @@ impl Store {
                 segs.join(", "),
                 self.dir.display()
             ),
-        }
+        })
     }
 
     /// Compares the log with the segments. Past the last intact record an interrupted writer
@@ -657,7 +667,7 @@ impl Store {
             let log = self.read_log()?;
             match self.survey(&log) {
                 Ok(s) => break s,
-                Err(e @ Error::Damaged { .. }) => {
+                Err(e @ Error::Store(StoreError::Damaged { .. })) => {
                     tries += 1;
                     let again = self.read_log()?;
                     if again.len() == log.len() || tries >= OPEN_RETRIES {
@@ -698,10 +708,10 @@ impl Store {
                 "opening the lock (a plain file the writer locks)",
             ))?;
         lock.try_lock().map_err(|_| {
-            Error::State(format!(
+            Error::Store(StoreError::State(format!(
                 "{} is open for writing by another process; one writer at a time",
                 self.dir.display()
-            ))
+            )))
         })?;
         Ok(lock)
     }
@@ -722,7 +732,7 @@ impl Store {
         for (f, field) in self.schema.fields.iter().enumerate() {
             if sizes[f] < ends[f] {
                 // Committed bytes are missing: growing the file would hide that behind zeros.
-                return Err(Error::Corrupt {
+                return Err(StoreError::Corrupt {
                     episode: records.len().saturating_sub(1) as u64,
                     field: field.name.clone(),
                     detail: format!(
@@ -730,7 +740,8 @@ impl Store {
                          truncated (open read-only to read the intact episodes)",
                         sizes[f], ends[f]
                     ),
-                });
+                }
+                .into());
             }
         }
         let mut log = OpenOptions::new()
@@ -788,8 +799,8 @@ impl Store {
     /// Reads records committed since the last call; returns how many episodes are visible.
     ///
     /// # Errors
-    /// [`Error::Io`] when the log cannot be read, [`Error::Corrupt`] for an intact record that
-    /// does not fit the schema (then none of the new records is taken).
+    /// [`StoreError::Io`] when the log cannot be read, [`StoreError::Corrupt`] for an intact record
+    /// that does not fit the schema (then none of the new records is taken).
     pub fn refresh(&mut self) -> Result<usize> {
         if self.writer.is_some() {
             return Ok(self.records.len());
@@ -835,8 +846,8 @@ impl Store {
     /// past them, nothing is written.
     ///
     /// # Errors
-    /// [`Error::State`] while a writer holds the store, [`Error::Io`] / [`Error::Damaged`]
-    /// when the schema or a segment cannot be read.
+    /// [`StoreError::State`] while a writer holds the store, [`StoreError::Io`] /
+    /// [`StoreError::Damaged`] when the schema or a segment cannot be read.
     pub fn repair(dir: &Path) -> Result<RepairReport> {
         let store = Self::open_files(dir)?;
         let _lock = store.lock()?;
@@ -1034,13 +1045,13 @@ impl Store {
     /// The committed record of episode `i`.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] when `i` is out of range.
+    /// [`InputError::InvalidArgument`] when `i` is out of range.
     pub fn record(&self, i: usize) -> Result<&Record> {
         self.records.get(i).ok_or_else(|| {
-            Error::InvalidArgument(format!(
+            Error::Input(InputError::InvalidArgument(format!(
                 "episode index {i} is out of range; the store has {} episodes",
                 self.records.len()
-            ))
+            )))
         })
     }
 
@@ -1058,29 +1069,30 @@ impl Store {
     /// checked whole on this handle's first read of it.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] for a range outside the episode or a wrong `out` length,
-    /// [`Error::Io`] for a failed read, [`Error::Corrupt`] naming the episode, field and step
-    /// of bytes that fail their checksum, do not decode, or lie past the end of a truncated
+    /// [`InputError::InvalidArgument`] for a range outside the episode or a wrong `out` length,
+    /// [`StoreError::Io`] for a failed read, [`StoreError::Corrupt`] naming the episode, field and
+    /// step of bytes that fail their checksum, do not decode, or lie past the end of a truncated
     /// segment.
     pub fn read(&self, i: usize, f: usize, start: u64, steps: u64, out: &mut [u8]) -> Result<()> {
         let r = self.record(i)?;
         let field = self.schema.fields.get(f).ok_or_else(|| {
-            Error::InvalidArgument(format!(
+            Error::Input(InputError::InvalidArgument(format!(
                 "field index {f} is out of range; the store has {} fields",
                 self.schema.fields.len()
-            ))
+            )))
         })?;
         let step = field.step_bytes() as u64;
         let fits = start
             .checked_add(steps)
             .is_some_and(|end| end <= r.steps && out.len() as u64 == steps * step);
         if !fits {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "steps {start}..{} of episode {i} (length {}) into {} bytes",
                 start.saturating_add(steps),
                 r.steps,
                 out.len()
-            )));
+            ))
+            .into());
         }
         if steps == 0 {
             return Ok(());
@@ -1151,18 +1163,18 @@ impl Store {
     /// The error for a failed read of field `f` of episode `i` from step `at`.
     fn read_error(&self, i: usize, f: usize, at: u64, e: &std::io::Error) -> Error {
         if e.kind() == ErrorKind::UnexpectedEof {
-            Error::Corrupt {
+            Error::Store(StoreError::Corrupt {
                 episode: i as u64,
                 field: self.schema.fields[f].name.clone(),
                 detail: format!(
                     "the segment ends inside the steps read from step {at}; it was truncated"
                 ),
-            }
+            })
         } else {
-            Error::Io {
+            Error::Store(StoreError::Io {
                 path: self.segment_path(f).display().to_string(),
                 message: format!("reading: {e}"),
-            }
+            })
         }
     }
 
@@ -1176,11 +1188,11 @@ impl Store {
                 steps.start, steps.end, steps.start
             )
         };
-        Error::Corrupt {
+        Error::Store(StoreError::Corrupt {
             episode: i as u64,
             field: self.schema.fields[f].name.clone(),
             detail: format!("checksum mismatch in {which}: the stored bytes changed after commit"),
-        }
+        })
     }
 
     /// Checks an extent without block checksums whole, once per handle.
@@ -1227,10 +1239,12 @@ impl Store {
         let ends = &self.chunk_ends[i][f];
         let begin = |s: usize| if s == 0 { 0 } else { ends[s - 1] };
         let step = field.step_bytes();
-        let corrupt = |detail: String| Error::Corrupt {
-            episode: i as u64,
-            field: field.name.clone(),
-            detail,
+        let corrupt = |detail: String| {
+            Error::Store(StoreError::Corrupt {
+                episode: i as u64,
+                field: field.name.clone(),
+                detail,
+            })
         };
         let (first, stop) = (start as usize, start as usize + out.len() / step);
         let mut s = first;
@@ -1298,7 +1312,7 @@ impl Store {
     /// Recomputes the checksum of every field of episode `i`.
     ///
     /// # Errors
-    /// [`Error::Corrupt`] naming the episode and field whose bytes changed (and the step, for
+    /// [`StoreError::Corrupt`] naming the episode and field whose bytes changed (and the step, for
     /// a compressed field or one with block checksums).
     pub fn verify(&self, i: usize) -> Result<()> {
         let r = self.record(i)?;
@@ -1309,15 +1323,16 @@ impl Store {
     /// is checked with before it is handed out).
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] for an index out of range, [`Error::Corrupt`] as
+    /// [`InputError::InvalidArgument`] for an index out of range, [`StoreError::Corrupt`] as
     /// [`Store::verify`].
     pub fn verify_field(&self, i: usize, f: usize) -> Result<()> {
         let r = self.record(i)?;
         if f >= self.schema.fields.len() {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "field index {f} is out of range; the store has {} fields",
                 self.schema.fields.len()
-            )));
+            ))
+            .into());
         }
         self.verify_extent(r.episode, f, &r.extents[f], &self.chunk_ends[i][f])
     }
@@ -1331,10 +1346,12 @@ impl Store {
 
     fn verify_extent(&self, episode: u64, f: usize, x: &Extent, ends: &[u64]) -> Result<()> {
         let field = &self.schema.fields[f];
-        let corrupt = |detail: String| Error::Corrupt {
-            episode,
-            field: field.name.clone(),
-            detail,
+        let corrupt = |detail: String| {
+            Error::Store(StoreError::Corrupt {
+                episode,
+                field: field.name.clone(),
+                detail,
+            })
         };
         let mut buf = vec![0_u8; x.bytes as usize];
         self.segments[f]
@@ -1391,15 +1408,17 @@ impl Store {
 
     fn writer(&mut self) -> Result<&mut Writer> {
         let dir = self.dir.display().to_string();
-        self.writer
-            .as_mut()
-            .ok_or_else(|| Error::State(format!("{dir} is open read-only; open it writable")))
+        self.writer.as_mut().ok_or_else(|| {
+            Error::Store(StoreError::State(format!(
+                "{dir} is open read-only; open it writable"
+            )))
+        })
     }
 
     /// Starts an episode with metadata `meta` (a JSON object).
     ///
     /// # Errors
-    /// [`Error::State`] when an episode is already open or the store is read-only.
+    /// [`StoreError::State`] when an episode is already open or the store is read-only.
     pub fn begin_episode(&mut self, meta: serde_json::Value) -> Result<()> {
         let n = self.schema.fields.len();
         let chunks = self
@@ -1420,9 +1439,10 @@ impl Store {
             .collect();
         let w = self.writer()?;
         if w.open.is_some() {
-            return Err(Error::State(
+            return Err(StoreError::State(
                 "an episode is already open; end_episode() or abort_episode() first".into(),
-            ));
+            )
+            .into());
         }
         w.open = Some(OpenEpisode {
             meta,
@@ -1441,9 +1461,9 @@ impl Store {
     /// chunk per step.
     ///
     /// # Errors
-    /// [`Error::State`] outside an episode, [`Error::InvalidArgument`] for a wrong field count
-    /// or byte length, [`Error::NonFinite`] for a NaN in a field that forbids it, [`Error::Io`]
-    /// for a failed write.
+    /// [`StoreError::State`] outside an episode, [`InputError::InvalidArgument`] for a wrong field
+    /// count or byte length, [`InputError::NonFinite`] for a NaN in a field that forbids it,
+    /// [`StoreError::Io`] for a failed write.
     pub fn append(&mut self, fields: &[&[u8]], steps: u64) -> Result<()> {
         let first = self
             .writer
@@ -1452,9 +1472,10 @@ impl Store {
             .map(|o| o.steps);
         self.schema.check_steps(fields, steps, first)?;
         if self.writer()?.open.is_none() {
-            return Err(Error::State(
+            return Err(StoreError::State(
                 "append outside an episode; call begin_episode(meta) first".into(),
-            ));
+            )
+            .into());
         }
         let encoded: Vec<Option<Vec<Vec<u8>>>> = self
             .schema
@@ -1476,7 +1497,7 @@ impl Store {
             .collect();
         let w = self.writer()?;
         let Some(open) = w.open.as_mut() else {
-            return Err(Error::State("append outside an episode".into()));
+            return Err(StoreError::State("append outside an episode".into()).into());
         };
         let mut failed = None;
         'fields: for (k, (bytes, chunks)) in fields.iter().zip(&encoded).enumerate() {
@@ -1503,7 +1524,7 @@ impl Store {
         if let Some(err) = failed {
             // Some fields got this step and others not: the episode cannot be completed.
             let _ = self.abort_episode();
-            return Err(Error::State(format!("{err}; the open episode was aborted")));
+            return Err(StoreError::State(format!("{err}; the open episode was aborted")).into());
         }
         open.steps += steps;
         Ok(())
@@ -1513,9 +1534,9 @@ impl Store {
     /// the episode's index.
     ///
     /// # Errors
-    /// [`Error::State`] outside an episode, for an episode without steps, or one whose record
+    /// [`StoreError::State`] outside an episode, for an episode without steps, or one whose record
     /// would exceed the log's frame limit (metadata or chunk tables over 64 MiB; the episode
-    /// stays open, to be aborted); [`Error::Io`].
+    /// stays open, to be aborted); [`StoreError::Io`].
     pub fn end_episode(&mut self) -> Result<u64> {
         let episode = self.records.len() as u64;
         let dir = self.dir.clone();
@@ -1523,12 +1544,13 @@ impl Store {
         let ff = footer_field(&self.schema);
         let w = self.writer()?;
         let Some(open) = w.open.as_ref() else {
-            return Err(Error::State("end_episode without begin_episode".into()));
+            return Err(StoreError::State("end_episode without begin_episode".into()).into());
         };
         if open.steps == 0 {
-            return Err(Error::State(
+            return Err(StoreError::State(
                 "the open episode has no steps; append at least one, or abort_episode()".into(),
-            ));
+            )
+            .into());
         }
         let extents: Vec<Extent> = (0..w.segments.len())
             .map(|k| Extent {
@@ -1546,12 +1568,13 @@ impl Store {
             meta: open.meta.clone(),
         };
         let Some(frame) = encode(&record) else {
-            return Err(Error::State(format!(
+            return Err(StoreError::State(format!(
                 "the episode's commit record would exceed {} MiB (its metadata, or the chunk \
                  tables of {} steps); abort_episode() and write it as shorter episodes",
                 MAX_PAYLOAD >> 20,
                 open.steps
-            )));
+            ))
+            .into());
         };
         // The episode's bytes first, then its footer (the same frame, in the footer field's
         // segment, once every other segment is synced), then its record.
@@ -1570,7 +1593,7 @@ impl Store {
         if let Err(e) = synced {
             let _ = self.abort_episode();
             let err = io(&dir, "syncing the episode's bytes")(e);
-            return Err(Error::State(format!("{err}; the open episode was aborted")));
+            return Err(StoreError::State(format!("{err}; the open episode was aborted")).into());
         }
         let w = self.writer()?;
         let log_path = dir.join(LOG_FILE);
@@ -1581,7 +1604,7 @@ impl Store {
             let _ = w.log.seek(SeekFrom::End(0));
             let _ = self.abort_episode();
             let err = io(&log_path, "appending a commit")(e);
-            return Err(Error::State(format!("{err}; the open episode was aborted")));
+            return Err(StoreError::State(format!("{err}; the open episode was aborted")).into());
         }
         w.open = None;
         for (end, x) in w.ends.iter_mut().zip(&record.extents) {
@@ -1605,12 +1628,12 @@ impl Store {
     /// Drops the open episode's steps (nothing of it becomes visible).
     ///
     /// # Errors
-    /// [`Error::State`] outside an episode, [`Error::Io`].
+    /// [`StoreError::State`] outside an episode, [`StoreError::Io`].
     pub fn abort_episode(&mut self) -> Result<()> {
         let dir = self.dir.clone();
         let w = self.writer()?;
         if w.open.take().is_none() {
-            return Err(Error::State("abort_episode without begin_episode".into()));
+            return Err(StoreError::State("abort_episode without begin_episode".into()).into());
         }
         for (seg, &end) in w.segments.iter_mut().zip(&w.ends) {
             seg.flush().map_err(io(&dir, "flushing"))?;
@@ -1625,7 +1648,7 @@ impl Store {
     /// store stays open for reading.
     ///
     /// # Errors
-    /// [`Error::Io`] when truncating an open episode fails.
+    /// [`StoreError::Io`] when truncating an open episode fails.
     pub fn close_writer(&mut self) -> Result<()> {
         if self.in_episode() {
             self.abort_episode()?;
@@ -1773,7 +1796,10 @@ mod tests {
         let path = dir.path().join("s");
         let mut w = Store::create(&path, schema()).unwrap();
         let (rgb, a) = step(1);
-        assert!(matches!(w.append(&[&rgb, &a], 1), Err(Error::State(_))));
+        assert!(matches!(
+            w.append(&[&rgb, &a], 1),
+            Err(Error::Store(StoreError::State(_)))
+        ));
         w.begin_episode(serde_json::json!({})).unwrap();
         let nan: Vec<u8> = [f32::NAN, 0.0]
             .iter()
@@ -1849,18 +1875,18 @@ mod tests {
         let err = r.verify(1).unwrap_err();
         assert_eq!(
             err,
-            Error::Corrupt {
+            Error::Store(StoreError::Corrupt {
                 episode: 1,
                 field: "action".into(),
                 detail: "checksum mismatch: the stored bytes changed after commit (in step 0)"
                     .into()
-            }
+            })
         );
         // Every read path checks it too, naming the step.
         let mut a = [0_u8; 8];
         let err = r.read(1, 1, 0, 1, &mut a).unwrap_err();
         assert!(
-            matches!(&err, Error::Corrupt { episode: 1, field, detail }
+            matches!(&err, Error::Store(StoreError::Corrupt { episode: 1, field, detail })
                 if field == "action" && detail.contains("step 0")),
             "{err}"
         );
@@ -1885,7 +1911,7 @@ mod tests {
             .unwrap();
         let err = Store::open(&path, true).unwrap_err();
         assert!(
-            matches!(err, Error::Corrupt { ref field, .. } if field == "rgb"),
+            matches!(err, Error::Store(StoreError::Corrupt { ref field, .. }) if field == "rgb"),
             "{err}"
         );
         assert_eq!(fs::metadata(&seg).unwrap().len(), 5);
@@ -2000,7 +2026,7 @@ mod tests {
         let r = Store::open(&path, false).unwrap();
         let err = r.verify(1).unwrap_err();
         assert!(
-            matches!(&err, Error::Corrupt { episode: 1, field, detail }
+            matches!(&err, Error::Store(StoreError::Corrupt { episode: 1, field, detail })
                 if field == "rgb" && detail.contains("checksum mismatch")
                     && detail.contains("step 2")),
             "{err}"
@@ -2008,7 +2034,7 @@ mod tests {
         let mut out = vec![0_u8; 768 * 3];
         let err = r.read(1, 0, 1, 3, &mut out).unwrap_err();
         assert!(
-            matches!(&err, Error::Corrupt { episode: 1, field, detail }
+            matches!(&err, Error::Store(StoreError::Corrupt { episode: 1, field, detail })
                 if field == "rgb" && detail.contains("step 2")),
             "{err}"
         );
@@ -2039,7 +2065,11 @@ mod tests {
         let mut out = vec![0_u8; 768 * 2];
         let err = r.read(2, 0, 0, 2, &mut out).unwrap_err();
         assert!(
-            matches!(&err, Error::Corrupt { episode: 2, detail, .. } if detail.contains("truncated")),
+            matches!(
+                &err,
+                Error::Store(StoreError::Corrupt { episode: 2, detail, .. })
+                    if detail.contains("truncated")
+            ),
             "{err}"
         );
         r.read(2, 0, 0, 1, &mut out[..768]).unwrap();
@@ -2047,7 +2077,7 @@ mod tests {
         r.verify(1).unwrap();
         assert!(matches!(
             Store::open(&path, true),
-            Err(Error::Corrupt { .. })
+            Err(Error::Store(StoreError::Corrupt { .. }))
         ));
     }
 
@@ -2091,7 +2121,11 @@ mod tests {
             forge_last_record(&path, edit);
             let err = Store::open(&path, false).unwrap_err();
             assert!(
-                matches!(&err, Error::Corrupt { episode: 2, detail, .. } if detail.contains(want)),
+                matches!(
+                    &err,
+                    Error::Store(StoreError::Corrupt { episode: 2, detail, .. })
+                        if detail.contains(want)
+                ),
                 "{want}: {err}"
             );
         }
@@ -2148,7 +2182,7 @@ mod tests {
             for writable in [false, true] {
                 let err = Store::open(&path, writable).unwrap_err();
                 assert!(
-                    matches!(&err, Error::Damaged { detail, .. }
+                    matches!(&err, Error::Store(StoreError::Damaged { detail, .. })
                         if detail.contains("lifd data repair") && detail.contains("rgb.seg")),
                     "{name} (writable {writable}): {err}"
                 );
@@ -2232,7 +2266,7 @@ mod tests {
         let mut a = [0_u8; 8];
         let err = r.read(1, 1, 0, 1, &mut a).unwrap_err();
         assert!(
-            matches!(&err, Error::Corrupt { episode: 1, field, detail }
+            matches!(&err, Error::Store(StoreError::Corrupt { episode: 1, field, detail })
                 if field == "action" && detail.contains("steps 0..5")),
             "{err}"
         );
@@ -2312,7 +2346,7 @@ mod tests {
         .unwrap();
         assert!(matches!(
             Store::open(&path, false),
-            Err(Error::SchemaMismatch(_))
+            Err(Error::Store(StoreError::SchemaMismatch(_)))
         ));
         fs::write(&schema_path, text.replace("\"lz4\"", "\"zstd\"")).unwrap();
         let err = Store::open(&path, false).unwrap_err();
@@ -2333,7 +2367,7 @@ mod tests {
             .collect();
         let err = w.append(&[&two, &nan], 2).unwrap_err();
         assert!(
-            matches!(&err, Error::NonFinite { name, location }
+            matches!(&err, Error::Input(InputError::NonFinite { name, location })
                 if name == "field \"action\"" && location.starts_with("episode step 2")),
             "{err}"
         );
@@ -2345,11 +2379,11 @@ mod tests {
         fs::write(dir.path().join("x"), b"1").unwrap();
         assert!(matches!(
             Store::create(dir.path(), schema()),
-            Err(Error::State(_))
+            Err(Error::Store(StoreError::State(_)))
         ));
         assert!(matches!(
             Store::open(dir.path(), false),
-            Err(Error::Io { .. })
+            Err(Error::Store(StoreError::Io { .. }))
         ));
     }
 }

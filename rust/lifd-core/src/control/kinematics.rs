@@ -36,7 +36,7 @@ use std::f64::consts::{FRAC_PI_2, PI, TAU};
 
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
-use crate::error::{Error, Result};
+use crate::{Error, InputError, Result};
 
 mod pose;
 
@@ -111,17 +111,19 @@ impl UrGeometry {
     fn validate(&self) -> Result<()> {
         let all = [self.d1, self.a2, self.a3, self.d4, self.d5, self.d6];
         if let Some(i) = all.iter().position(|v| !v.is_finite()) {
-            return Err(Error::NonFinite {
+            return Err(InputError::NonFinite {
                 name: "UR geometry".into(),
                 location: format!("parameter {i} (d1, a2, a3, d4, d5, d6)"),
-            });
+            }
+            .into());
         }
         if self.a2 == 0.0 || self.a3 == 0.0 || self.d4 <= 0.0 {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "UR geometry needs a2 != 0, a3 != 0 and d4 > 0 for the closed-form inverse \
                  kinematics, got a2 = {}, a3 = {}, d4 = {}",
                 self.a2, self.a3, self.d4
-            )));
+            ))
+            .into());
         }
         Ok(())
     }
@@ -280,8 +282,8 @@ impl Kinematics {
     /// Another UR arm (or a calibrated UR5e), TCP at the flange, joint limits `+-2 pi`.
     ///
     /// # Errors
-    /// [`Error::NonFinite`] for a non-finite length, [`Error::InvalidArgument`] when `a2`, `a3`
-    /// is zero or `d4 <= 0` (the solver's derivation needs them).
+    /// [`InputError::NonFinite`] for a non-finite length, [`InputError::InvalidArgument`] when
+    /// `a2`, `a3` is zero or `d4 <= 0` (the solver's derivation needs them).
     pub fn new(geometry: UrGeometry) -> Result<Self> {
         geometry.validate()?;
         Ok(Self {
@@ -294,7 +296,7 @@ impl Kinematics {
     /// base-to-TCP.
     ///
     /// # Errors
-    /// [`Error::NonFinite`] for a non-finite offset.
+    /// [`InputError::NonFinite`] for a non-finite offset.
     pub fn with_tcp(mut self, tcp: Isometry3<f64>) -> Result<Self> {
         check_isometry(&tcp, "TCP offset")?;
         self.tcp = tcp;
@@ -305,16 +307,17 @@ impl Kinematics {
     /// Sets per-joint position limits (radians) that [`Kinematics::inverse_nearest`] respects.
     ///
     /// # Errors
-    /// [`Error::NonFinite`] for a non-finite bound, [`Error::InvalidArgument`] when a minimum is
-    /// not below its maximum.
+    /// [`InputError::NonFinite`] for a non-finite bound, [`InputError::InvalidArgument`] when a
+    /// minimum is not below its maximum.
     pub fn with_joint_limits(mut self, q_min: Joints, q_max: Joints) -> Result<Self> {
         check_joints(&q_min, "q_min")?;
         check_joints(&q_max, "q_max")?;
         if let Some(i) = (0..6).find(|&i| q_min[i] >= q_max[i]) {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "joint {i}: lower limit {} is not below upper limit {}",
                 q_min[i], q_max[i]
-            )));
+            ))
+            .into());
         }
         self.q_min = q_min;
         self.q_max = q_max;
@@ -386,16 +389,17 @@ impl Kinematics {
     /// singularity, `|sin q5| < 1e-10`).
     ///
     /// # Errors
-    /// [`Error::NonFinite`] for a non-finite pose or hint; [`Error::InvalidArgument`] when the
-    /// pose is out of reach (the wrist centre too far from the shoulder, or within `d4` of the
-    /// base axis).
+    /// [`InputError::NonFinite`] for a non-finite pose or hint; [`InputError::InvalidArgument`]
+    /// when the pose is out of reach (the wrist centre too far from the shoulder, or within `d4` of
+    /// the base axis).
     pub fn inverse(&self, pose: &Isometry3<f64>, q6_hint: f64) -> Result<IkSolutions> {
         check_isometry(pose, "pose")?;
         if !q6_hint.is_finite() {
-            return Err(Error::NonFinite {
+            return Err(InputError::NonFinite {
                 name: "q6_hint".into(),
                 location: "value".into(),
-            });
+            }
+            .into());
         }
         let g = self.geometry;
         let flange = Frame::from_isometry(&(pose * self.tcp_inverse));
@@ -410,11 +414,12 @@ impl Kinematics {
         let rho = o5.x.hypot(o5.y);
         let ratio = g.d4 / rho;
         if ratio > 1.0 + REACH_SLACK {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "pose unreachable: the wrist centre is {rho:.6} m from the base axis, inside \
                  the shoulder offset d4 = {} m",
                 g.d4
-            )));
+            ))
+            .into());
         }
         let psi = if ratio >= 1.0 - BRANCH_SNAP {
             FRAC_PI_2
@@ -469,11 +474,12 @@ impl Kinematics {
             }
         }
         if out.is_empty() {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "pose unreachable: the wrist is beyond the arm's reach |a2| + |a3| = {} m \
                  (cos q3 would be {farthest_reach:.6})",
                 g.a2.abs() + g.a3.abs()
-            )));
+            ))
+            .into());
         }
         Ok(out)
     }
@@ -485,8 +491,9 @@ impl Kinematics {
     /// deterministic). At the wrist singularity `q6` stays at `q_current[5]`.
     ///
     /// # Errors
-    /// [`Error::NonFinite`] for a non-finite pose or `q_current`; [`Error::InvalidArgument`]
-    /// for an unreachable pose or when no solution fits the joint limits.
+    /// [`InputError::NonFinite`] for a non-finite pose or `q_current`;
+    /// [`InputError::InvalidArgument`] for an unreachable pose or when no solution fits the joint
+    /// limits.
     pub fn inverse_nearest(&self, pose: &Isometry3<f64>, q_current: &Joints) -> Result<Joints> {
         check_joints(q_current, "q_current")?;
         let solutions = self.inverse(pose, q_current[5])?;
@@ -505,11 +512,11 @@ impl Kinematics {
             }
         }
         best.map(|(_, q)| q).ok_or_else(|| {
-            Error::InvalidArgument(format!(
+            Error::Input(InputError::InvalidArgument(format!(
                 "none of the {} inverse-kinematics solutions of the pose lies within the joint \
                  limits",
                 solutions.len()
-            ))
+            )))
         })
     }
 
@@ -565,10 +572,11 @@ pub fn wrap_angle(angle: f64) -> f64 {
 
 fn check_joints(q: &Joints, name: &str) -> Result<()> {
     match q.iter().position(|v| !v.is_finite()) {
-        Some(i) => Err(Error::NonFinite {
+        Some(i) => Err(InputError::NonFinite {
             name: name.into(),
             location: format!("joint {i}"),
-        }),
+        }
+        .into()),
         None => Ok(()),
     }
 }
@@ -579,10 +587,11 @@ fn check_isometry(iso: &Isometry3<f64>, name: &str) -> Result<()> {
     if t.iter().chain(q.coords.iter()).all(|v| v.is_finite()) {
         Ok(())
     } else {
-        Err(Error::NonFinite {
+        Err(InputError::NonFinite {
             name: name.into(),
             location: "translation or rotation of the transform".into(),
-        })
+        }
+        .into())
     }
 }
 

@@ -36,7 +36,7 @@ use super::kinematics::{Joints, Kinematics, Pose};
 use super::script::{self, ScriptConfig};
 use super::session::{self, Session};
 use super::trajectory::{JointLimits, JointState};
-use crate::{Error, Result};
+use crate::{InputError, Result, RobotError};
 
 /// Commands the queue holds between two ticks.
 pub const COMMAND_CAPACITY: usize = 1024;
@@ -117,7 +117,7 @@ impl LoopConfig {
     /// Checks every parameter.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] / [`Error::NonFinite`] naming the parameter.
+    /// [`InputError::InvalidArgument`] / [`InputError::NonFinite`] naming the parameter.
     pub fn validate(&self) -> Result<()> {
         self.limits.validate()?;
         self.workspace.validate()?;
@@ -126,11 +126,12 @@ impl LoopConfig {
         if let Some(r) = self.gripper_register {
             let name = gripper_field(r);
             if r > 47 || self.script.output_names().contains(&name) {
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "gripper_register must be an output double register in 0..=47 that the \
                      servo program does not write ({}), got {r}",
                     self.script.output_names()[2]
-                )));
+                ))
+                .into());
             }
         }
         let ranges: [(&str, f64, f64, f64); 5] = [
@@ -142,9 +143,10 @@ impl LoopConfig {
         ];
         for (name, v, lo, hi) in ranges {
             if !(v.is_finite() && (lo..=hi).contains(&v)) {
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "{name} must be in [{lo}, {hi}], got {v}"
-                )));
+                ))
+                .into());
             }
         }
         let (hold, fault) = (self.silence_hold, self.silence_fault);
@@ -154,16 +156,18 @@ impl LoopConfig {
             && hold < fault
             && fault <= 1000.0)
         {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "silence thresholds need 1 <= silence_hold < silence_fault <= 1000 periods, got \
                  {hold} and {fault}"
-            )));
+            ))
+            .into());
         }
         if self.command_timeout.is_nan() || self.command_timeout <= 0.0 {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "command_timeout must be positive (inf disables it), got {}",
                 self.command_timeout
-            )));
+            ))
+            .into());
         }
         Ok(())
     }
@@ -291,10 +295,11 @@ impl RobotLoop {
     /// time base of [`RobotLoop::schedule_waypoint`] and of the published host times.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] for a bad configuration or an arm outside the limits;
-    /// [`Error::NotFound`] / [`Error::InUse`] for refused recipe fields; [`Error::Io`] when the
-    /// controller cannot be reached or the real-time priority is refused (the message names
-    /// the missing `CAP_SYS_NICE` / rtprio limit); [`Error::State`] when the program does not
+    /// [`InputError::InvalidArgument`] for a bad configuration or an arm outside the limits;
+    /// [`RobotError::NotFound`] / [`RobotError::InUse`] for refused recipe fields;
+    /// [`RobotError::Connection`] when the controller cannot be reached;
+    /// [`RobotError::Priority`] when the real-time priority is refused (the message names the
+    /// missing `CAP_SYS_NICE` / rtprio limit); [`RobotError::Fault`] when the program does not
     /// start.
     pub fn connect(cfg: LoopConfig, monotonic_now: f64) -> Result<Self> {
         cfg.validate()?;
@@ -349,7 +354,7 @@ impl RobotLoop {
                     Some(session)
                 }
             })
-            .map_err(|e| Error::State(format!("cannot start the control thread: {e}")))?;
+            .map_err(|e| RobotError::State(format!("cannot start the control thread: {e}")))?;
         let this = Self {
             cfg,
             kinematics,
@@ -360,9 +365,7 @@ impl RobotLoop {
             closed: AtomicBool::new(false),
         };
         let started = started_rx.recv().unwrap_or_else(|_| {
-            Err(Error::State(
-                "the control thread ended before it started".into(),
-            ))
+            Err(RobotError::State("the control thread ended before it started".into()).into())
         });
         match started {
             Ok(()) => Ok(this),
@@ -413,13 +416,15 @@ impl RobotLoop {
     /// seconds (longer when the speed limits need it).
     ///
     /// # Errors
-    /// A bad target (see [`targets::resolve`]) or duration; [`Error::State`] when the loop is
-    /// faulted, stopped, or its queue is full. Nothing moves then.
+    /// A bad target (see [`targets::resolve`]) or duration; as [`RobotLoop::check_running`]
+    /// when the loop is faulted or stopped; [`RobotError::State`] when its queue is full.
+    /// Nothing moves then.
     pub fn servo(&self, target: &[f64; 6], frame: TargetFrame, duration: f64) -> Result<()> {
         if !(duration.is_finite() && duration >= 0.0) {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "duration must be finite and >= 0 s, got {duration}"
-            )));
+            ))
+            .into());
         }
         let q = self.resolve(target, frame)?;
         self.push(Command::Servo { q, duration })?;
@@ -434,10 +439,11 @@ impl RobotLoop {
     /// As [`RobotLoop::servo`], and a non-finite `t`.
     pub fn schedule_waypoint(&self, target: &[f64; 6], frame: TargetFrame, t: f64) -> Result<()> {
         if !t.is_finite() {
-            return Err(Error::NonFinite {
+            return Err(InputError::NonFinite {
                 name: "t".into(),
                 location: format!("value {t}"),
-            });
+            }
+            .into());
         }
         let q = self.resolve(target, frame)?;
         self.push(Command::Waypoint { q, t })?;
@@ -457,32 +463,36 @@ impl RobotLoop {
         self.check_running()?;
         let mut queue = lock(&self.shared.commands);
         if queue.len() >= COMMAND_CAPACITY {
-            return Err(Error::State(format!(
+            return Err(RobotError::State(format!(
                 "the command queue is full ({COMMAND_CAPACITY} commands since the last tick): \
                  the control loop is not keeping up"
-            )));
+            ))
+            .into());
         }
         queue.push(command);
         Ok(())
     }
 
-    /// [`Error::State`] when the loop is closed, dead or faulted.
+    /// Whether the loop takes commands.
     ///
     /// # Errors
-    /// As described, with the reason.
+    /// [`RobotError::State`] when the loop is closed, [`RobotError::Connection`] when it died
+    /// (the connection broke or went silent), [`RobotError::Fault`] when the robot is faulted;
+    /// each with the reason.
     pub fn check_running(&self) -> Result<()> {
         if self.closed.load(Ordering::Acquire) {
-            return Err(Error::State("the robot connection is closed".into()));
+            return Err(RobotError::State("the robot connection is closed".into()).into());
         }
         let st = lock(&self.shared.state);
         if let Some(e) = &st.error {
-            return Err(Error::Io {
-                path: format!("{}:{}", self.cfg.host, self.cfg.rtde_port),
+            return Err(RobotError::Connection {
+                addr: format!("{}:{}", self.cfg.host, self.cfg.rtde_port),
                 message: format!("the control loop stopped: {e}"),
-            });
+            }
+            .into());
         }
         if let Some(f) = st.core.fault() {
-            return Err(Error::State(format!("robot fault: {f}")));
+            return Err(RobotError::Fault(format!("robot fault: {f}")).into());
         }
         Ok(())
     }
@@ -531,14 +541,15 @@ impl RobotLoop {
     /// controller first (pendant or dashboard `unlock protective stop`).
     ///
     /// # Errors
-    /// [`Error::State`] naming what still blocks motion, or the loop is closed or dead.
+    /// [`RobotError::Fault`] naming what still blocks motion; [`RobotError::State`] when the
+    /// loop is closed or dead.
     #[allow(
         clippy::disallowed_methods,
         reason = "the caller's thread polls for the loop's answer; the loop itself never sleeps"
     )]
     pub fn rearm(&self, timeout: f64) -> Result<()> {
         if self.closed.load(Ordering::Acquire) {
-            return Err(Error::State("the robot connection is closed".into()));
+            return Err(RobotError::State("the robot connection is closed".into()).into());
         }
         let deadline = Instant::now() + Duration::from_secs_f64(timeout.clamp(0.1, 60.0));
         // Judge by packages that left the controller after this call (a stop cleared a moment
@@ -553,9 +564,10 @@ impl RobotLoop {
             (st.core.fault(), st.last_obs, st.error.clone())
         };
         if let Some(e) = error {
-            return Err(Error::State(format!(
+            return Err(RobotError::State(format!(
                 "the control loop stopped ({e}); connect again"
-            )));
+            ))
+            .into());
         }
         if fault.is_none() {
             return Ok(());
@@ -563,7 +575,7 @@ impl RobotLoop {
         if let Some(f @ (Fault::ProtectiveStop { .. } | Fault::SafetyStop { .. })) =
             self::core::check(&obs)
         {
-            return Err(Error::State(format!("cannot rearm: {f}")));
+            return Err(RobotError::Fault(format!("cannot rearm: {f}")).into());
         }
         let timeout = Duration::from_secs_f64(self.cfg.connect_timeout);
         if obs.runtime_state == 4 || obs.runtime_state == 3 {
@@ -574,9 +586,10 @@ impl RobotLoop {
                 timeout,
             )?;
             if reply.to_lowercase().contains("failed") {
-                return Err(Error::State(format!(
+                return Err(RobotError::Fault(format!(
                     "cannot rearm: the dashboard refused to resume the program ({reply})"
-                )));
+                ))
+                .into());
             }
         } else if obs.runtime_state != 2 || obs.script_state <= 0 {
             let text = script::servo_program(&self.cfg.script)?;
@@ -591,7 +604,7 @@ impl RobotLoop {
             std::thread::sleep(Duration::from_millis(2));
             let mut st = lock(&self.shared.state);
             if let Some(e) = &st.error {
-                return Err(Error::State(format!("the control loop stopped ({e})")));
+                return Err(RobotError::State(format!("the control loop stopped ({e})")).into());
             }
             match st.rearm_result.take() {
                 Some(Ok(())) => {
@@ -602,15 +615,16 @@ impl RobotLoop {
                 }
                 Some(Err(why)) if Instant::now() >= deadline => {
                     st.rearm_requested = false;
-                    return Err(Error::State(format!("cannot rearm: {why}")));
+                    return Err(RobotError::Fault(format!("cannot rearm: {why}")).into());
                 }
                 // Not ready yet (the program is starting): ask again next tick.
                 Some(Err(_)) => st.rearm_requested = true,
                 None if Instant::now() >= deadline => {
                     st.rearm_requested = false;
-                    return Err(Error::State(
+                    return Err(RobotError::Fault(
                         "cannot rearm: the control loop did not answer in time".into(),
-                    ));
+                    )
+                    .into());
                 }
                 None => {}
             }
@@ -621,7 +635,8 @@ impl RobotLoop {
     /// Idempotent; also what dropping the handle does.
     ///
     /// # Errors
-    /// [`Error::Io`] when the stop program cannot be sent (the connection is closed anyway).
+    /// [`RobotError::Connection`] when the stop program cannot be sent (the connection is closed
+    /// anyway).
     pub fn close(&self) -> Result<()> {
         if self.closed.swap(true, Ordering::AcqRel) {
             return Ok(());

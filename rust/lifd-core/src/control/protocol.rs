@@ -18,7 +18,7 @@
 
 use std::fmt;
 
-use crate::{Error, Result};
+use crate::{Error, InputError, Result, RobotError};
 
 /// The TCP port an RTDE controller listens on.
 pub const DEFAULT_PORT: u16 = 30004;
@@ -175,7 +175,7 @@ impl Frame<'_> {
 /// field is checked as soon as its two bytes are present, the type byte as soon as it is.
 ///
 /// # Errors
-/// [`Error::Protocol`] for a size below [`HEADER_LEN`] or above `max_len`, or an unknown type
+/// [`RobotError::Protocol`] for a size below [`HEADER_LEN`] or above `max_len`, or an unknown type
 /// byte. Either means the stream has lost its framing and cannot be resynchronised.
 pub fn peek_frame_len(bytes: &[u8], max_len: usize) -> Result<Option<usize>> {
     let (Some(&hi), Some(&lo)) = (bytes.first(), bytes.get(1)) else {
@@ -183,14 +183,16 @@ pub fn peek_frame_len(bytes: &[u8], max_len: usize) -> Result<Option<usize>> {
     };
     let size = usize::from(u16::from_be_bytes([hi, lo]));
     if size < HEADER_LEN {
-        return Err(Error::Protocol(format!(
+        return Err(RobotError::Protocol(format!(
             "package declares size {size}, smaller than the {HEADER_LEN}-byte header"
-        )));
+        ))
+        .into());
     }
     if size > max_len {
-        return Err(Error::Protocol(format!(
+        return Err(RobotError::Protocol(format!(
             "package declares size {size}, above the limit of {max_len} bytes"
-        )));
+        ))
+        .into());
     }
     let Some(&code) = bytes.get(2) else {
         return Ok(None);
@@ -207,7 +209,9 @@ fn unknown_type(code: u8) -> Error {
     } else {
         String::new()
     };
-    Error::Protocol(format!("unknown package type 0x{code:02x}{shown}"))
+    Error::Robot(RobotError::Protocol(format!(
+        "unknown package type 0x{code:02x}{shown}"
+    )))
 }
 
 /// Splits the first whole package off `bytes`: the frame and the bytes it took.
@@ -358,12 +362,13 @@ impl Decoder {
     /// so garbage is caught at the first header.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] unless `HEADER_LEN <= max_len <= MAX_PACKAGE_LEN`.
+    /// [`InputError::InvalidArgument`] unless `HEADER_LEN <= max_len <= MAX_PACKAGE_LEN`.
     pub fn with_max_package_len(max_len: usize) -> Result<Self> {
         if !(HEADER_LEN..=MAX_PACKAGE_LEN).contains(&max_len) {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "max_package_len must be in [{HEADER_LEN}, {MAX_PACKAGE_LEN}], got {max_len}"
-            )));
+            ))
+            .into());
         }
         Ok(Self::with_buffer(max_len))
     }
@@ -425,13 +430,14 @@ impl Decoder {
     /// Marks `n` bytes written into [`Decoder::spare_mut`] as received.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] when `n` is larger than the spare space.
+    /// [`InputError::InvalidArgument`] when `n` is larger than the spare space.
     pub fn commit(&mut self, n: usize) -> Result<()> {
         let spare = self.buf.len() - self.end;
         if n > spare {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "commit of {n} bytes, but only {spare} bytes were free"
-            )));
+            ))
+            .into());
         }
         self.end += n;
         Ok(())
@@ -452,7 +458,7 @@ impl Decoder {
     /// The next whole package, or `None` until more bytes arrive.
     ///
     /// # Errors
-    /// [`Error::Protocol`] on a framing error (see [`peek_frame_len`]); it is not consumed, so
+    /// [`RobotError::Protocol`] on a framing error (see [`peek_frame_len`]); it is not consumed, so
     /// every later call reports it again.
     pub fn next_frame(&mut self) -> Result<Option<Frame<'_>>> {
         let pending = self.buf.get(self.start..self.end).unwrap_or_default();
@@ -546,11 +552,12 @@ impl<'a> Reader<'a> {
 
     pub(crate) fn take(&mut self, n: usize) -> Result<&'a [u8]> {
         if self.bytes.len() < n {
-            return Err(Error::Protocol(format!(
+            return Err(RobotError::Protocol(format!(
                 "{} is truncated: needs {n} more bytes, {} left",
                 self.what,
                 self.bytes.len()
-            )));
+            ))
+            .into());
         }
         let (head, tail) = self.bytes.split_at(n);
         self.bytes = tail;
@@ -585,10 +592,11 @@ impl<'a> Reader<'a> {
         match self.u8()? {
             0 => Ok(false),
             1 => Ok(true),
-            b => Err(Error::Protocol(format!(
+            b => Err(RobotError::Protocol(format!(
                 "{}: flag byte {b} is neither 0 nor 1",
                 self.what
-            ))),
+            ))
+            .into()),
         }
     }
 
@@ -597,11 +605,12 @@ impl<'a> Reader<'a> {
         if self.bytes.is_empty() {
             Ok(())
         } else {
-            Err(Error::Protocol(format!(
+            Err(RobotError::Protocol(format!(
                 "{} has {} unexpected trailing bytes",
                 self.what,
                 self.bytes.len()
-            )))
+            ))
+            .into())
         }
     }
 
@@ -614,24 +623,25 @@ impl<'a> Reader<'a> {
 
 fn ascii<'a>(bytes: &'a [u8], what: &str) -> Result<&'a str> {
     if let Some(pos) = bytes.iter().position(|b| !b.is_ascii()) {
-        return Err(Error::Protocol(format!(
-            "{what}: byte {pos} of the text is not ASCII"
-        )));
+        return Err(
+            RobotError::Protocol(format!("{what}: byte {pos} of the text is not ASCII")).into(),
+        );
     }
-    std::str::from_utf8(bytes).map_err(|e| Error::Protocol(format!("{what}: {e}")))
+    std::str::from_utf8(bytes)
+        .map_err(|e| Error::Robot(RobotError::Protocol(format!("{what}: {e}"))))
 }
 
 /// Writes one package (header + payload pieces) at the end of `out`.
 ///
 /// # Errors
-/// [`Error::InvalidArgument`] when the payload is longer than [`MAX_PAYLOAD_LEN`]; `out` is
+/// [`InputError::InvalidArgument`] when the payload is longer than [`MAX_PAYLOAD_LEN`]; `out` is
 /// then unchanged.
 pub fn write_package(out: &mut Vec<u8>, package_type: PackageType, parts: &[&[u8]]) -> Result<()> {
     let payload: usize = parts.iter().map(|p| p.len()).sum();
     let size = u16::try_from(HEADER_LEN + payload).map_err(|_| {
-        Error::InvalidArgument(format!(
+        Error::Input(InputError::InvalidArgument(format!(
             "{package_type} payload of {payload} bytes exceeds the {MAX_PAYLOAD_LEN}-byte limit"
-        ))
+        )))
     })?;
     out.reserve(usize::from(size));
     out.extend_from_slice(&size.to_be_bytes());
@@ -670,15 +680,16 @@ impl ControllerVersion {
     /// Checks an output rate for this controller: finite and in `(0, max_output_frequency]`.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] naming the valid range.
+    /// [`InputError::InvalidArgument`] naming the valid range.
     pub fn check_output_frequency(&self, hz: f64) -> Result<()> {
         let max = self.max_output_frequency();
         if hz.is_finite() && hz > 0.0 && hz <= max {
             Ok(())
         } else {
-            Err(Error::InvalidArgument(format!(
+            Err(InputError::InvalidArgument(format!(
                 "RTDE output frequency {hz} Hz is outside (0, {max}] for controller {self}"
-            )))
+            ))
+            .into())
         }
     }
 }
@@ -797,9 +808,10 @@ impl TextMessage<'_> {
 
     fn encode_v1(&self, out: &mut Vec<u8>) -> Result<()> {
         if !self.source.is_empty() {
-            return Err(Error::InvalidArgument(
+            return Err(InputError::InvalidArgument(
                 "protocol 1 text messages carry no source; leave it empty".into(),
-            ));
+            )
+            .into());
         }
         write_package(
             out,
@@ -811,10 +823,10 @@ impl TextMessage<'_> {
 
 fn text_len(text: &[u8], what: &str) -> Result<u8> {
     u8::try_from(text.len()).map_err(|_| {
-        Error::InvalidArgument(format!(
+        Error::Input(InputError::InvalidArgument(format!(
             "text message {what} of {} bytes exceeds the {MAX_TEXT_LEN}-byte limit of protocol 2",
             text.len()
-        ))
+        )))
     })
 }
 
@@ -876,7 +888,7 @@ impl<'a> Request<'a> {
     /// Decodes a request as a controller (or simulator) receives it.
     ///
     /// # Errors
-    /// [`Error::Protocol`] when the payload does not have the layout of its type in `version`
+    /// [`RobotError::Protocol`] when the payload does not have the layout of its type in `version`
     /// (truncated, trailing bytes, non-ASCII names, a text message under protocol 1).
     pub fn decode(frame: Frame<'a>, version: ProtocolVersion) -> Result<Self> {
         let p = frame.payload;
@@ -894,9 +906,10 @@ impl<'a> Request<'a> {
             PackageType::TextMessage => match version {
                 ProtocolVersion::V2 => Self::TextMessage(TextMessage::decode_v2(p)?),
                 ProtocolVersion::V1 => {
-                    return Err(Error::Protocol(
+                    return Err(RobotError::Protocol(
                         "protocol 1 defines no text message from the client".into(),
-                    ))
+                    )
+                    .into())
                 }
             },
             PackageType::ControlPackageSetupOutputs => {
@@ -931,7 +944,7 @@ impl<'a> Request<'a> {
     /// Appends the encoded package to `out` (reuse one buffer to avoid allocating).
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] for what the protocol cannot carry: an output frequency that
+    /// [`InputError::InvalidArgument`] for what the protocol cannot carry: an output frequency that
     /// is missing (protocol 2), present (protocol 1) or not a positive finite number, a text
     /// message under protocol 1 or longer than 255 bytes, names that are not ASCII, a payload
     /// over [`MAX_PAYLOAD_LEN`]. `out` is unchanged on error.
@@ -944,9 +957,10 @@ impl<'a> Request<'a> {
             Self::GetUrControlVersion | Self::Start | Self::Pause => write_package(out, ty, &[]),
             Self::TextMessage(ref text) => match version {
                 ProtocolVersion::V2 => text.encode_v2(out),
-                ProtocolVersion::V1 => Err(Error::InvalidArgument(
+                ProtocolVersion::V1 => Err(InputError::InvalidArgument(
                     "protocol 1 defines no text message from the client".into(),
-                )),
+                )
+                .into()),
             },
             Self::SetupOutputs { frequency, names } => {
                 check_ascii_arg(names)?;
@@ -954,18 +968,21 @@ impl<'a> Request<'a> {
                     (ProtocolVersion::V2, Some(hz)) if hz.is_finite() && hz > 0.0 => {
                         write_package(out, ty, &[&hz.to_be_bytes(), names.as_bytes()])
                     }
-                    (ProtocolVersion::V2, Some(hz)) => Err(Error::InvalidArgument(format!(
+                    (ProtocolVersion::V2, Some(hz)) => Err(InputError::InvalidArgument(format!(
                         "output frequency must be a positive finite number of Hz, got {hz}"
-                    ))),
-                    (ProtocolVersion::V2, None) => Err(Error::InvalidArgument(
+                    ))
+                    .into()),
+                    (ProtocolVersion::V2, None) => Err(InputError::InvalidArgument(
                         "protocol 2 output setup needs a frequency".into(),
-                    )),
+                    )
+                    .into()),
                     (ProtocolVersion::V1, None) => write_package(out, ty, &[names.as_bytes()]),
-                    (ProtocolVersion::V1, Some(_)) => Err(Error::InvalidArgument(
+                    (ProtocolVersion::V1, Some(_)) => Err(InputError::InvalidArgument(
                         "protocol 1 output setup has no frequency (it streams at the \
                          controller rate)"
                             .into(),
-                    )),
+                    )
+                    .into()),
                 }
             }
             Self::SetupInputs { names } => {
@@ -993,9 +1010,7 @@ fn check_ascii_arg(text: &str) -> Result<()> {
     if text.is_ascii() {
         Ok(())
     } else {
-        Err(Error::InvalidArgument(format!(
-            "RTDE names must be ASCII, got {text:?}"
-        )))
+        Err(InputError::InvalidArgument(format!("RTDE names must be ASCII, got {text:?}")).into())
     }
 }
 
@@ -1064,7 +1079,7 @@ impl<'a> Reply<'a> {
     /// Decodes a package from the controller. Does not allocate unless it fails.
     ///
     /// # Errors
-    /// [`Error::Protocol`] when the payload does not have the layout of its type in `version`:
+    /// [`RobotError::Protocol`] when the payload does not have the layout of its type in `version`:
     /// truncated, trailing bytes, an accepted flag other than 0/1, non-ASCII type names.
     pub fn decode(frame: Frame<'a>, version: ProtocolVersion) -> Result<Self> {
         let p = frame.payload;
@@ -1130,7 +1145,7 @@ impl<'a> Reply<'a> {
     /// Appends the encoded package to `out` (what a controller or simulator sends).
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] when a recipe id is missing (protocol 2) or present
+    /// [`InputError::InvalidArgument`] when a recipe id is missing (protocol 2) or present
     /// (protocol 1) where that version has none, for text the version cannot carry, type
     /// names that are not ASCII, or a payload over [`MAX_PAYLOAD_LEN`]. `out` is unchanged on
     /// error.
@@ -1185,12 +1200,13 @@ impl<'a> Reply<'a> {
 fn versioned_id(id: Option<u8>, version: ProtocolVersion, what: &str) -> Result<Option<u8>> {
     match (version, id) {
         (ProtocolVersion::V2, Some(_)) | (ProtocolVersion::V1, None) => Ok(id),
-        (ProtocolVersion::V2, None) => Err(Error::InvalidArgument(format!(
+        (ProtocolVersion::V2, None) => Err(InputError::InvalidArgument(format!(
             "a protocol 2 {what} needs a recipe id"
-        ))),
-        (ProtocolVersion::V1, Some(_)) => Err(Error::InvalidArgument(format!(
-            "a protocol 1 {what} has no recipe id"
-        ))),
+        ))
+        .into()),
+        (ProtocolVersion::V1, Some(_)) => {
+            Err(InputError::InvalidArgument(format!("a protocol 1 {what} has no recipe id")).into())
+        }
     }
 }
 
@@ -1232,7 +1248,7 @@ mod tests {
     }
 
     fn is_protocol(e: &Error, needle: &str) -> bool {
-        matches!(e, Error::Protocol(m) if m.contains(needle))
+        matches!(e, Error::Robot(RobotError::Protocol(m)) if m.contains(needle))
     }
 
     #[test]

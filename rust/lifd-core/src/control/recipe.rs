@@ -13,7 +13,7 @@
 use std::fmt;
 
 use super::protocol::{PackageType, Reader, HEADER_LEN, MAX_PACKAGE_LEN};
-use crate::{Error, Result};
+use crate::{Error, InputError, Result, RobotError};
 
 /// The longest comma-separated name list a setup request may carry (UR manual; `docs/rtde.md` §4).
 pub const MAX_NAME_LIST_LEN: usize = 2048;
@@ -120,13 +120,16 @@ impl TypeAnswer {
     /// Parses one entry of a setup reply's type list.
     ///
     /// # Errors
-    /// [`Error::Protocol`] for a name that is neither a type nor `NOT_FOUND`/`IN_USE`.
+    /// [`RobotError::Protocol`] for a name that is neither a type nor `NOT_FOUND`/`IN_USE`.
     pub fn parse(name: &str) -> Result<Self> {
         match name {
             NOT_FOUND => Ok(Self::NotFound),
             IN_USE => Ok(Self::InUse),
             _ => FieldType::from_name(name).map(Self::Type).ok_or_else(|| {
-                Error::Protocol(format!("unknown RTDE type name {:?}", excerpt(name)))
+                Error::Robot(RobotError::Protocol(format!(
+                    "unknown RTDE type name {:?}",
+                    excerpt(name)
+                )))
             }),
         }
     }
@@ -411,21 +414,20 @@ impl Direction {
 /// the comma-separated list).
 ///
 /// # Errors
-/// [`Error::InvalidArgument`] saying what is wrong with the name.
+/// [`InputError::InvalidArgument`] saying what is wrong with the name.
 pub fn check_name(name: &str) -> Result<()> {
     if name.is_empty() {
-        return Err(Error::InvalidArgument(
-            "an RTDE variable name is empty".into(),
-        ));
+        return Err(InputError::InvalidArgument("an RTDE variable name is empty".into()).into());
     }
     if let Some(c) = name
         .chars()
         .find(|c| !(c.is_ascii_alphanumeric() || *c == '_'))
     {
-        return Err(Error::InvalidArgument(format!(
+        return Err(InputError::InvalidArgument(format!(
             "RTDE variable name {name:?} contains {c:?}; only ASCII letters, digits and '_' are \
              allowed"
-        )));
+        ))
+        .into());
     }
     Ok(())
 }
@@ -434,12 +436,13 @@ pub fn check_name(name: &str) -> Result<()> {
 /// and the [`MAX_NAME_LIST_LEN`] limit. No trailing comma.
 ///
 /// # Errors
-/// [`Error::InvalidArgument`] for an empty list, a bad name or a list over the limit.
+/// [`InputError::InvalidArgument`] for an empty list, a bad name or a list over the limit.
 pub fn join_names<S: AsRef<str>>(names: &[S]) -> Result<String> {
     if names.is_empty() {
-        return Err(Error::InvalidArgument(
+        return Err(InputError::InvalidArgument(
             "an RTDE recipe needs at least one variable".into(),
-        ));
+        )
+        .into());
     }
     let mut list = String::new();
     for (i, name) in names.iter().enumerate() {
@@ -450,9 +453,10 @@ pub fn join_names<S: AsRef<str>>(names: &[S]) -> Result<String> {
         }
         list.push_str(name);
         if list.len() > MAX_NAME_LIST_LEN {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "RTDE name list exceeds {MAX_NAME_LIST_LEN} bytes at variable {i} ({name:?})"
-            )));
+            ))
+            .into());
         }
     }
     Ok(list)
@@ -509,7 +513,7 @@ impl Recipe {
     /// recipe, whose packages carry none.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] for no fields, a bad name, a name list over
+    /// [`InputError::InvalidArgument`] for no fields, a bad name, a name list over
     /// [`MAX_NAME_LIST_LEN`], an input recipe without id, or values too long for one package.
     pub fn new<S, I>(direction: Direction, id: Option<u8>, fields: I) -> Result<Self>
     where
@@ -517,9 +521,9 @@ impl Recipe {
         I: IntoIterator<Item = (S, FieldType)>,
     {
         if direction == Direction::Input && id.is_none() {
-            return Err(Error::InvalidArgument(
-                "an RTDE input recipe needs an id".into(),
-            ));
+            return Err(
+                InputError::InvalidArgument("an RTDE input recipe needs an id".into()).into(),
+            );
         }
         let mut out = Vec::new();
         let mut offset = 0;
@@ -529,9 +533,10 @@ impl Recipe {
             check_name(&name)?;
             list_len += name.len() + usize::from(!out.is_empty());
             if list_len > MAX_NAME_LIST_LEN {
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "RTDE name list exceeds {MAX_NAME_LIST_LEN} bytes at variable {name:?}"
-                )));
+                ))
+                .into());
             }
             out.push(Field {
                 name,
@@ -541,9 +546,10 @@ impl Recipe {
             offset += field_type.size();
         }
         if out.is_empty() {
-            return Err(Error::InvalidArgument(
+            return Err(InputError::InvalidArgument(
                 "an RTDE recipe needs at least one variable".into(),
-            ));
+            )
+            .into());
         }
         let recipe = Self {
             direction,
@@ -552,9 +558,10 @@ impl Recipe {
             values_len: offset,
         };
         if recipe.package_len() > MAX_PACKAGE_LEN {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "RTDE recipe values take {offset} bytes, more than one package holds"
-            )));
+            ))
+            .into());
         }
         Ok(recipe)
     }
@@ -565,10 +572,10 @@ impl Recipe {
     /// [`super::protocol::Reply::SetupInputs`]); `None` for a protocol-1 output setup.
     ///
     /// # Errors
-    /// [`Error::NotFound`] or [`Error::InUse`] naming the first variable the controller refused
-    /// (a recipe with any refused variable is unusable); [`Error::Protocol`] when the reply has
-    /// another number of types than names were sent, or an unknown type name;
-    /// [`Error::InvalidArgument`] as [`Recipe::new`].
+    /// [`RobotError::NotFound`] or [`RobotError::InUse`] naming the first variable the controller
+    /// refused (a recipe with any refused variable is unusable); [`RobotError::Protocol`] when the
+    /// reply has another number of types than names were sent, or an unknown type name;
+    /// [`InputError::InvalidArgument`] as [`Recipe::new`].
     pub fn from_setup_reply<S: AsRef<str>>(
         direction: Direction,
         names: &[S],
@@ -589,12 +596,12 @@ impl Recipe {
             let field = name.as_ref().to_owned();
             match answer {
                 TypeAnswer::NotFound => {
-                    return Err(Error::NotFound {
+                    return Err(Error::Robot(RobotError::NotFound {
                         field,
                         direction: direction.name(),
-                    })
+                    }))
                 }
-                TypeAnswer::InUse => return Err(Error::InUse { field }),
+                TypeAnswer::InUse => return Err(Error::Robot(RobotError::InUse { field })),
                 TypeAnswer::Type(_) => {}
             }
         }
@@ -674,19 +681,20 @@ impl Recipe {
     /// index the value slice in the loop.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] when the recipe lacks the field or it has another type.
+    /// [`InputError::InvalidArgument`] when the recipe lacks the field or it has another type.
     pub fn require(&self, name: &str, field_type: FieldType) -> Result<usize> {
         let i = self.index_of(name).ok_or_else(|| {
-            Error::InvalidArgument(format!(
+            Error::Input(InputError::InvalidArgument(format!(
                 "RTDE {} recipe has no variable {name:?}",
                 self.direction.name()
-            ))
+            )))
         })?;
         let found = self.fields.get(i).map_or(field_type, |f| f.ty);
         if found != field_type {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "RTDE variable {name:?} is {found}, expected {field_type}"
-            )));
+            ))
+            .into());
         }
         Ok(i)
     }
@@ -703,12 +711,13 @@ impl Recipe {
             return Ok(());
         }
         let show = |id: Option<u8>| id.map_or_else(|| "none".to_owned(), |i| i.to_string());
-        Err(Error::Protocol(format!(
+        Err(RobotError::Protocol(format!(
             "data package for recipe id {}, but the {} recipe has id {}",
             show(recipe_id),
             self.direction.name(),
             show(self.id)
-        )))
+        ))
+        .into())
     }
 
     /// Decodes the values of one data package into `out`, one value per field.
@@ -719,9 +728,9 @@ impl Recipe {
     /// may be partly overwritten.
     ///
     /// # Errors
-    /// [`Error::Protocol`] for another recipe id, a payload of the wrong size for the recipe or
-    /// a `BOOL` byte other than 0/1; [`Error::InvalidArgument`] when `out` does not have one
-    /// slot per field.
+    /// [`RobotError::Protocol`] for another recipe id, a payload of the wrong size for the recipe
+    /// or a `BOOL` byte other than 0/1; [`InputError::InvalidArgument`] when `out` does not have
+    /// one slot per field.
     pub fn decode_into(
         &self,
         recipe_id: Option<u8>,
@@ -730,20 +739,22 @@ impl Recipe {
     ) -> Result<()> {
         self.check_id(recipe_id)?;
         if values.len() != self.values_len {
-            return Err(Error::Protocol(format!(
+            return Err(RobotError::Protocol(format!(
                 "data package for {} recipe {:?} has {} value bytes, the recipe needs {}",
                 self.direction.name(),
                 self.id,
                 values.len(),
                 self.values_len
-            )));
+            ))
+            .into());
         }
         if out.len() != self.fields.len() {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "{} value slots for a recipe of {} fields",
                 out.len(),
                 self.fields.len()
-            )));
+            ))
+            .into());
         }
         let mut r = Reader::new(values, "DATA_PACKAGE");
         for (slot, field) in out.iter_mut().zip(&self.fields) {
@@ -770,31 +781,34 @@ impl Recipe {
     /// error allocates (its message). On error `buf` is unchanged.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] when `values` does not have one value of the right type per
+    /// [`InputError::InvalidArgument`] when `values` does not have one value of the right type per
     /// field, or `buf` is shorter than [`Recipe::package_len`].
     pub fn encode_into(&self, values: &[Value], buf: &mut [u8]) -> Result<usize> {
         let len = self.package_len();
         if buf.len() < len {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "buffer of {} bytes for a {len}-byte data package",
                 buf.len()
-            )));
+            ))
+            .into());
         }
         if values.len() != self.fields.len() {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "{} values for a recipe of {} fields",
                 values.len(),
                 self.fields.len()
-            )));
+            ))
+            .into());
         }
         for (value, field) in values.iter().zip(&self.fields) {
             if value.field_type() != field.ty {
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "RTDE variable {:?} is {}, got a {} value",
                     field.name,
                     field.ty,
                     value.field_type()
-                )));
+                ))
+                .into());
             }
         }
         // `package_len` <= MAX_PACKAGE_LEN was checked when the recipe was built.
@@ -824,11 +838,11 @@ impl Recipe {
 
 fn count_mismatch(direction: Direction, names: usize, types: &str) -> Error {
     let answered = types.split(',').count();
-    Error::Protocol(format!(
+    Error::Robot(RobotError::Protocol(format!(
         "{} setup reply lists {answered} types for {names} requested variables ({:?})",
         direction.name(),
         excerpt(types)
-    ))
+    )))
 }
 
 #[cfg(test)]
@@ -1008,10 +1022,10 @@ mod tests {
         .unwrap_err();
         assert_eq!(
             err,
-            Error::NotFound {
+            Error::Robot(RobotError::NotFound {
                 field: "actual_TCP_forc".into(),
                 direction: "output"
-            }
+            })
         );
         assert!(err.to_string().contains("\"actual_TCP_forc\""), "{err}");
 
@@ -1020,9 +1034,9 @@ mod tests {
             .unwrap_err();
         assert_eq!(
             err,
-            Error::InUse {
+            Error::Robot(RobotError::InUse {
                 field: "input_int_register_0".into()
-            }
+            })
         );
         assert!(err.to_string().contains("input_int_register_0"));
 
@@ -1031,10 +1045,10 @@ mod tests {
             .unwrap_err();
         assert_eq!(
             err,
-            Error::NotFound {
+            Error::Robot(RobotError::NotFound {
                 field: "input_double_register_0".into(),
                 direction: "input"
-            }
+            })
         );
     }
 
@@ -1050,7 +1064,10 @@ mod tests {
         ] {
             let err =
                 Recipe::from_setup_reply(Direction::Output, &names, Some(1), types).unwrap_err();
-            assert!(matches!(err, Error::Protocol(_)), "{types:?}: {err}");
+            assert!(
+                matches!(err, Error::Robot(RobotError::Protocol(_))),
+                "{types:?}: {err}"
+            );
         }
         // A hostile, very long type list: error after names.len() + 1 entries, message bounded.
         let long = "DOUBLE,".repeat(5000);
@@ -1072,17 +1089,17 @@ mod tests {
         for bad in [&value[..7], &[0; 9][..], &[][..]] {
             let err = recipe.decode_into(Some(1), bad, &mut out).unwrap_err();
             assert!(
-                matches!(&err, Error::Protocol(m) if m.contains("value bytes")),
+                matches!(&err, Error::Robot(RobotError::Protocol(m)) if m.contains("value bytes")),
                 "{err}"
             );
         }
         assert!(matches!(
             recipe.decode_into(Some(2), &value, &mut out),
-            Err(Error::Protocol(_))
+            Err(Error::Robot(RobotError::Protocol(_)))
         ));
         assert!(matches!(
             recipe.decode_into(None, &value, &mut out),
-            Err(Error::Protocol(_))
+            Err(Error::Robot(RobotError::Protocol(_)))
         ));
         assert!(recipe.decode_into(Some(1), &value, &mut []).is_err());
         // BOOL bytes other than 0/1 are rejected (misaligned or hostile data).

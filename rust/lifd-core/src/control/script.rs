@@ -18,7 +18,7 @@
 
 use std::fmt::Write as _;
 
-use crate::{Error, Result};
+use crate::{InputError, Result};
 
 /// First line of the program; the simulator recognises the program by it.
 pub const HEADER: &str = "# lifd_servo v1";
@@ -62,23 +62,25 @@ impl ScriptConfig {
     /// Checks the parameters.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] for a base above 38 (no room for 10 registers below 48), or
+    /// [`InputError::InvalidArgument`] for a base above 38 (no room for 10 registers below 48), or
     /// a non-positive or non-finite watchdog frequency or speed.
     pub fn validate(&self) -> Result<()> {
         if self.base > 38 {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "script register base {} leaves no room for 10 registers (at most 38)",
                 self.base
-            )));
+            ))
+            .into());
         }
         for (name, v) in [
             ("watchdog_hz", self.watchdog_hz),
             ("max_speed", self.max_speed),
         ] {
             if !(v.is_finite() && v > 0.0) {
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "script {name} must be positive and finite, got {v}"
-                )));
+                ))
+                .into());
             }
         }
         Ok(())

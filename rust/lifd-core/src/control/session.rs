@@ -3,8 +3,8 @@
 //!
 //! [`Session::connect`] negotiates protocol 2 (falling back to 1 when the controller refuses)
 //! and reads the controller version; [`Session::setup_outputs`] / [`Session::setup_inputs`]
-//! agree on recipes (a `NOT_FOUND` or `IN_USE` answer is the typed [`Error::NotFound`] /
-//! [`Error::InUse`] naming the field); [`Session::start`] / [`Session::pause`] switch the
+//! agree on recipes (a `NOT_FOUND` or `IN_USE` answer is the typed [`RobotError::NotFound`] /
+//! [`RobotError::InUse`] naming the field); [`Session::start`] / [`Session::pause`] switch the
 //! output stream. Replies are matched by type: unsolicited text messages are kept in
 //! [`Session::messages`], and data packages that arrive before a start or pause
 //! acknowledgement are dropped (URCL does the same).
@@ -22,7 +22,7 @@ use super::protocol::{
     TextMessage,
 };
 use super::recipe::{join_names, Direction, Recipe, Value};
-use crate::{Error, Result};
+use crate::{Error, InputError, Result, RobotError};
 
 /// The dashboard server's port.
 pub const DASHBOARD_PORT: u16 = 29999;
@@ -36,23 +36,25 @@ fn resolve(host: &str, port: u16) -> Result<SocketAddr> {
     let mut addrs = (host, port)
         .to_socket_addrs()
         .map_err(|e| io_error(host, port, "resolving the address", &e))?;
-    addrs.next().ok_or_else(|| Error::Io {
-        path: format!("{host}:{port}"),
-        message: "the host name resolves to no address".into(),
+    addrs.next().ok_or_else(|| {
+        Error::Robot(RobotError::Connection {
+            addr: format!("{host}:{port}"),
+            message: "the host name resolves to no address".into(),
+        })
     })
 }
 
 fn io_error(host: &str, port: u16, doing: &str, e: &std::io::Error) -> Error {
-    Error::Io {
-        path: format!("{host}:{port}"),
+    Error::Robot(RobotError::Connection {
+        addr: format!("{host}:{port}"),
         message: format!("{doing}: {e}"),
-    }
+    })
 }
 
 /// Opens a TCP connection with a timeout (also set as read and write timeout).
 ///
 /// # Errors
-/// [`Error::Io`] naming the address when it cannot be resolved or reached.
+/// [`RobotError::Connection`] naming the address when it cannot be resolved or reached.
 pub fn connect_tcp(host: &str, port: u16, timeout: Duration) -> Result<TcpStream> {
     let addr = resolve(host, port)?;
     let stream = TcpStream::connect_timeout(&addr, timeout)
@@ -70,7 +72,7 @@ pub fn connect_tcp(host: &str, port: u16, timeout: Duration) -> Result<TcpStream
 /// missing. A program sent this way replaces the one running.
 ///
 /// # Errors
-/// [`Error::Io`] when the port cannot be reached or the write fails.
+/// [`RobotError::Connection`] when the port cannot be reached or the write fails.
 pub fn upload_script(host: &str, port: u16, script: &str, timeout: Duration) -> Result<()> {
     let mut stream = connect_tcp(host, port, timeout)?;
     let mut text = script.to_owned();
@@ -89,7 +91,8 @@ pub fn upload_script(host: &str, port: u16, script: &str, timeout: Duration) -> 
 /// returns the reply line, without its newline.
 ///
 /// # Errors
-/// [`Error::Io`] when the dashboard cannot be reached or does not answer within `timeout`.
+/// [`RobotError::Connection`] when the dashboard cannot be reached or does not answer within
+/// `timeout`.
 pub fn dashboard_command(
     host: &str,
     port: u16,
@@ -168,8 +171,8 @@ impl Session {
     /// the controller version. `timeout` bounds the connection and every reply.
     ///
     /// # Errors
-    /// [`Error::Io`] when the controller cannot be reached or stops answering;
-    /// [`Error::Protocol`] when it answers out of protocol.
+    /// [`RobotError::Connection`] when the controller cannot be reached or stops answering;
+    /// [`RobotError::Protocol`] when it answers out of protocol.
     pub fn connect(host: &str, port: u16, timeout: Duration) -> Result<Self> {
         let stream = connect_tcp(host, port, timeout)?;
         let mut session = Self {
@@ -245,9 +248,9 @@ impl Session {
     /// the controller's).
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] for a rate the controller cannot serve or bad names;
-    /// [`Error::NotFound`] naming the first unknown variable; [`Error::Io`] / [`Error::Protocol`]
-    /// for transport trouble.
+    /// [`InputError::InvalidArgument`] for a rate the controller cannot serve or bad names;
+    /// [`RobotError::NotFound`] naming the first unknown variable; [`RobotError::Connection`] /
+    /// [`RobotError::Protocol`] for transport trouble.
     pub fn setup_outputs<S: AsRef<str>>(&mut self, names: &[S], frequency: f64) -> Result<&Recipe> {
         self.controller.check_output_frequency(frequency)?;
         let list = join_names(names)?;
@@ -270,8 +273,8 @@ impl Session {
     /// Sets up one more input recipe and returns its index in [`Session::input_recipes`].
     ///
     /// # Errors
-    /// [`Error::NotFound`] / [`Error::InUse`] naming the first refused variable; otherwise as
-    /// [`Session::setup_outputs`].
+    /// [`RobotError::NotFound`] / [`RobotError::InUse`] naming the first refused variable;
+    /// otherwise as [`Session::setup_outputs`].
     pub fn setup_inputs<S: AsRef<str>>(&mut self, names: &[S]) -> Result<usize> {
         let list = join_names(names)?;
         let reply = self.request(&Request::SetupInputs { names: &list })?;
@@ -287,17 +290,18 @@ impl Session {
     /// Starts the output stream.
     ///
     /// # Errors
-    /// [`Error::State`] when the controller refuses; transport errors as above.
+    /// [`RobotError::State`] when the controller refuses; transport errors as above.
     pub fn start(&mut self) -> Result<()> {
         match self.request(&Request::Start)? {
             Reply::Start { accepted: true } => {
                 self.started = true;
                 Ok(())
             }
-            Reply::Start { accepted: false } => Err(Error::State(format!(
+            Reply::Start { accepted: false } => Err(RobotError::State(format!(
                 "the controller at {} refused to start the RTDE output stream",
                 self.peer
-            ))),
+            ))
+            .into()),
             other => Err(unexpected("start", &other)),
         }
     }
@@ -305,17 +309,18 @@ impl Session {
     /// Pauses the output stream; data packages still in flight are dropped.
     ///
     /// # Errors
-    /// [`Error::State`] when the controller refuses; transport errors as above.
+    /// [`RobotError::State`] when the controller refuses; transport errors as above.
     pub fn pause(&mut self) -> Result<()> {
         match self.request(&Request::Pause)? {
             Reply::Pause { accepted: true } => {
                 self.started = false;
                 Ok(())
             }
-            Reply::Pause { accepted: false } => Err(Error::State(format!(
+            Reply::Pause { accepted: false } => Err(RobotError::State(format!(
                 "the controller at {} refused to pause the RTDE output stream",
                 self.peer
-            ))),
+            ))
+            .into()),
             other => Err(unexpected("pause", &other)),
         }
     }
@@ -342,13 +347,12 @@ impl Session {
     /// allocation once the output buffer has grown to the largest input package.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] for an unknown index or values that do not fit the recipe;
-    /// [`Error::Io`] when the write fails.
+    /// [`InputError::InvalidArgument`] for an unknown index or values that do not fit the recipe;
+    /// [`RobotError::Connection`] when the write fails.
     pub fn send_inputs(&mut self, index: usize, values: &[Value]) -> Result<()> {
-        let recipe = self
-            .inputs
-            .get(index)
-            .ok_or_else(|| Error::InvalidArgument(format!("no input recipe with index {index}")))?;
+        let recipe = self.inputs.get(index).ok_or_else(|| {
+            InputError::InvalidArgument(format!("no input recipe with index {index}"))
+        })?;
         let len = recipe.package_len();
         if self.out_buf.len() < len {
             self.out_buf.resize(len, 0);
@@ -356,9 +360,11 @@ impl Session {
         let n = recipe.encode_into(values, &mut self.out_buf)?;
         let peer = &self.peer;
         let bytes = self.out_buf.get(..n).unwrap_or_default();
-        self.stream.write_all(bytes).map_err(|e| Error::Io {
-            path: peer.clone(),
-            message: format!("sending an input package: {e}"),
+        self.stream.write_all(bytes).map_err(|e| {
+            Error::Robot(RobotError::Connection {
+                addr: peer.clone(),
+                message: format!("sending an input package: {e}"),
+            })
         })
     }
 
@@ -368,12 +374,12 @@ impl Session {
     /// message).
     ///
     /// # Errors
-    /// [`Error::State`] before an output recipe exists; [`Error::Io`] when the connection
-    /// closes or fails; [`Error::Protocol`] for a framing error or a package that does not fit
-    /// the recipe.
+    /// [`RobotError::State`] before an output recipe exists; [`RobotError::Connection`] when the
+    /// connection closes or fails; [`RobotError::Protocol`] for a framing error or a package that
+    /// does not fit the recipe.
     pub fn read_newest(&mut self, deadline: Instant, out: &mut [Value]) -> Result<ReadOutcome> {
         if self.output.is_none() {
-            return Err(Error::State("no RTDE output recipe set up".into()));
+            return Err(RobotError::State("no RTDE output recipe set up".into()).into());
         }
         loop {
             let wait = deadline.saturating_duration_since(Instant::now());
@@ -409,26 +415,30 @@ impl Session {
     fn fill(&mut self, wait: Option<Duration>) -> Result<bool> {
         let wait = wait.map(|w| w.max(Duration::from_micros(50)));
         let peer = &self.peer;
-        self.stream.set_read_timeout(wait).map_err(|e| Error::Io {
-            path: peer.clone(),
-            message: format!("setting the read timeout: {e}"),
-        })?;
+        self.stream
+            .set_read_timeout(wait)
+            .map_err(|e| RobotError::Connection {
+                addr: peer.clone(),
+                message: format!("setting the read timeout: {e}"),
+            })?;
         let spare = self.decoder.spare_mut();
         match self.stream.read(spare) {
-            Ok(0) => Err(Error::Io {
-                path: self.peer.clone(),
+            Ok(0) => Err(RobotError::Connection {
+                addr: self.peer.clone(),
                 message: "the controller closed the RTDE connection".into(),
-            }),
+            }
+            .into()),
             Ok(n) => {
                 self.decoder.commit(n)?;
                 Ok(true)
             }
             Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => Ok(false),
             Err(e) if e.kind() == ErrorKind::Interrupted => Ok(true),
-            Err(e) => Err(Error::Io {
-                path: self.peer.clone(),
+            Err(e) => Err(RobotError::Connection {
+                addr: self.peer.clone(),
                 message: format!("reading from the RTDE connection: {e}"),
-            }),
+            }
+            .into()),
         }
     }
 
@@ -457,17 +467,19 @@ impl Session {
     }
 
     fn io(&self, doing: &str, e: &std::io::Error) -> Error {
-        Error::Io {
-            path: self.peer.clone(),
+        Error::Robot(RobotError::Connection {
+            addr: self.peer.clone(),
             message: format!("{doing}: {e}"),
-        }
+        })
     }
 
     fn write_out(&mut self) -> Result<()> {
         let peer = &self.peer;
-        self.stream.write_all(&self.out_buf).map_err(|e| Error::Io {
-            path: peer.clone(),
-            message: format!("sending to the controller: {e}"),
+        self.stream.write_all(&self.out_buf).map_err(|e| {
+            Error::Robot(RobotError::Connection {
+                addr: peer.clone(),
+                message: format!("sending to the controller: {e}"),
+            })
         })
     }
 
@@ -500,10 +512,11 @@ impl Session {
             }
             let wait = deadline.saturating_duration_since(Instant::now());
             if wait.is_zero() || !self.fill(Some(wait))? {
-                return Err(Error::Io {
-                    path: self.peer.clone(),
+                return Err(RobotError::Connection {
+                    addr: self.peer.clone(),
                     message: format!("no {want} reply within {:?}", self.timeout),
-                });
+                }
+                .into());
             }
         }
     }
@@ -522,10 +535,10 @@ fn keep_text(messages: &mut Vec<String>, frame: Frame<'_>, version: ProtocolVers
 }
 
 fn unexpected(what: &str, reply: &Reply<'_>) -> Error {
-    Error::Protocol(format!(
+    Error::Robot(RobotError::Protocol(format!(
         "expected the {what} reply, got a {} package",
         reply.package_type()
-    ))
+    )))
 }
 
 #[cfg(test)]
@@ -725,14 +738,17 @@ mod tests {
         assert_eq!(s.protocol_version(), ProtocolVersion::V1);
         let e = s.setup_outputs(&["timestamp", "bogus"], 125.0).unwrap_err();
         assert!(
-            matches!(&e, Error::NotFound { field, .. } if field == "bogus"),
+            matches!(&e, Error::Robot(RobotError::NotFound { field, .. }) if field == "bogus"),
             "{e}"
         );
         let e = s
             .setup_inputs(&["input_int_register_24", "input_int_register_25"])
             .unwrap_err();
         assert!(
-            matches!(&e, Error::InUse { field } if field == "input_int_register_25"),
+            matches!(
+                &e,
+                Error::Robot(RobotError::InUse { field }) if field == "input_int_register_25"
+            ),
             "{e}"
         );
         assert!(
@@ -749,6 +765,9 @@ mod tests {
         let port = listener.local_addr().expect("addr").port();
         drop(listener);
         let e = Session::connect("127.0.0.1", port, Duration::from_millis(200)).unwrap_err();
-        assert!(matches!(e, Error::Io { .. }), "{e}");
+        assert!(
+            matches!(e, Error::Robot(RobotError::Connection { .. })),
+            "{e}"
+        );
     }
 }

@@ -56,7 +56,7 @@ pub use schedule::{Knot, Schedule, WaypointOutcome};
 pub use streamer::{Goal, Streamer};
 
 use crate::control::kinematics::Joints;
-use crate::error::{Error, Result};
+use crate::{InputError, Result};
 
 /// Number of joints the streamer plans for.
 pub const DOF: usize = 6;
@@ -99,7 +99,7 @@ impl JointLimits {
     /// non-empty.
     ///
     /// # Errors
-    /// [`Error::NonFinite`] or [`Error::InvalidArgument`] naming the bound and joint.
+    /// [`InputError::NonFinite`] or [`InputError::InvalidArgument`] naming the bound and joint.
     pub fn validate(&self) -> Result<()> {
         let rows: [(&str, &Joints); 5] = [
             ("position_min", &self.position_min),
@@ -113,17 +113,19 @@ impl JointLimits {
         }
         for (name, row) in &rows[2..] {
             if let Some(i) = row.iter().position(|&v| v <= 0.0) {
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "{name} limit of joint {i} must be positive, got {}",
                     row[i]
-                )));
+                ))
+                .into());
             }
         }
         if let Some(i) = (0..DOF).find(|&i| self.position_min[i] >= self.position_max[i]) {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "joint {i}: position_min {} is not below position_max {}",
                 self.position_min[i], self.position_max[i]
-            )));
+            ))
+            .into());
         }
         Ok(())
     }
@@ -131,10 +133,11 @@ impl JointLimits {
     fn check_position(&self, q: &Joints, name: &str) -> Result<()> {
         check_finite(q, name)?;
         match (0..DOF).find(|&i| q[i] < self.position_min[i] || q[i] > self.position_max[i]) {
-            Some(i) => Err(Error::InvalidArgument(format!(
+            Some(i) => Err(InputError::InvalidArgument(format!(
                 "{name}: joint {i} at {} rad is outside its limits [{}, {}]",
                 q[i], self.position_min[i], self.position_max[i]
-            ))),
+            ))
+            .into()),
             None => Ok(()),
         }
     }
@@ -150,11 +153,12 @@ impl JointLimits {
                 || (a < 0.0 && v + ramp > self.velocity[i])
                 || (a > 0.0 && v - ramp < -self.velocity[i])
             {
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "{name}: joint {i} at {a} rad/s² with velocity {v} rad/s does not fit the \
                      acceleration limit {} and velocity limit {}",
                     self.acceleration[i], self.velocity[i]
-                )));
+                ))
+                .into());
             }
         }
         Ok(())
@@ -179,10 +183,11 @@ impl JointLimits {
     fn check_velocity(&self, qd: &Joints, name: &str) -> Result<()> {
         check_finite(qd, name)?;
         match (0..DOF).find(|&i| qd[i].abs() > self.velocity[i]) {
-            Some(i) => Err(Error::InvalidArgument(format!(
+            Some(i) => Err(InputError::InvalidArgument(format!(
                 "{name}: joint {i} at {} rad/s exceeds its velocity limit {}",
                 qd[i], self.velocity[i]
-            ))),
+            ))
+            .into()),
             None => Ok(()),
         }
     }
@@ -268,10 +273,11 @@ impl JointTarget {
 
 fn check_finite(v: &Joints, name: &str) -> Result<()> {
     match v.iter().position(|x| !x.is_finite()) {
-        Some(i) => Err(Error::NonFinite {
+        Some(i) => Err(InputError::NonFinite {
             name: name.into(),
             location: format!("joint {i}"),
-        }),
+        }
+        .into()),
         None => Ok(()),
     }
 }
@@ -280,10 +286,11 @@ fn check_time(t: f64, name: &str) -> Result<()> {
     if t.is_finite() {
         Ok(())
     } else {
-        Err(Error::NonFinite {
+        Err(InputError::NonFinite {
             name: name.into(),
             location: format!("value {t}"),
-        })
+        }
+        .into())
     }
 }
 

@@ -17,7 +17,7 @@ use rayon::prelude::*;
 use super::kernels::{argmax, dot_f64, Float, Tokens};
 use super::lsap::{solve_row_major, Workspace};
 use super::prefix::PrefixBound;
-use crate::{Error, Result};
+use crate::{InputError, Result};
 
 /// Matched cosines of a batch of episodes.
 #[derive(Debug, Clone, PartialEq)]
@@ -149,9 +149,9 @@ fn match_step<T: Float>(
 /// `permutation`: also return `Π_t` (see [`MatchedCosine::permutation`]).
 ///
 /// # Errors
-/// [`Error::Shape`] when `B`, `H` or `d` differ, [`Error::Empty`] for a zero-length axis,
-/// [`Error::NonFinite`] / [`Error::ZeroNorm`] naming the first offending token (in episode,
-/// step, token order).
+/// [`InputError::Shape`] when `B`, `H` or `d` differ, [`InputError::Empty`] for a zero-length axis,
+/// [`InputError::NonFinite`] / [`InputError::ZeroNorm`] naming the first offending token (in
+/// episode, step, token order).
 pub fn matched_cosine<T: Float>(
     generated: ArrayView4<'_, T>,
     teacher: ArrayView4<'_, T>,
@@ -164,19 +164,21 @@ pub fn matched_cosine<T: Float>(
         ("teacher", teacher.shape()),
     ] {
         if shape.contains(&0) {
-            return Err(Error::Empty {
+            return Err(InputError::Empty {
                 name: name.into(),
                 shape: shape.to_vec(),
-            });
+            }
+            .into());
         }
     }
     if (b, h, d) != (tb, th, td) {
-        return Err(Error::Shape(format!(
+        return Err(InputError::Shape(format!(
             "generated (B, H, M, d) = {:?} and teacher {:?} must agree on episodes B, steps H \
              and token width d",
             generated.shape(),
             teacher.shape()
-        )));
+        ))
+        .into());
     }
     // Rows are the smaller token set, so the solver always sees a wide matrix.
     let teacher_rows = mt <= mg;
@@ -236,6 +238,7 @@ mod tests {
     use ndarray::{Array, Array4};
 
     use super::*;
+    use crate::Error;
 
     fn lcg(seed: u64) -> impl FnMut() -> f64 {
         let mut s = seed;
@@ -303,15 +306,18 @@ mod tests {
         let err = matched_cosine(g.view(), s.view(), false).unwrap_err();
         assert_eq!(
             err,
-            Error::NonFinite {
+            Error::Input(InputError::NonFinite {
                 name: "teacher".into(),
                 location: "episode 0, step 1, token 2".into()
-            }
+            })
         );
         s[[0, 1, 2, 0]] = 0.0;
         s.slice_mut(s![0, 0, 1, ..]).fill(0.0);
         let err = matched_cosine(g.view(), s.view(), false).unwrap_err();
-        assert!(matches!(err, Error::ZeroNorm { .. }), "{err}");
+        assert!(
+            matches!(err, Error::Input(InputError::ZeroNorm { .. })),
+            "{err}"
+        );
     }
 
     #[test]
@@ -320,12 +326,12 @@ mod tests {
         let s = random((1, 2, 3, 5), 9);
         assert!(matches!(
             matched_cosine(g.view(), s.view(), false),
-            Err(Error::Shape(_))
+            Err(Error::Input(InputError::Shape(_)))
         ));
         let e = Array4::<f64>::zeros((1, 0, 3, 4));
         assert!(matches!(
             matched_cosine(e.view(), e.view(), false),
-            Err(Error::Empty { .. })
+            Err(Error::Input(InputError::Empty { .. }))
         ));
     }
 }

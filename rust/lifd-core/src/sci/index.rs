@@ -3,7 +3,7 @@
 
 use ndarray::ArrayView1;
 
-use crate::{Error, Result};
+use crate::{InputError, Result};
 
 /// The paper's warm-up: steps before `W` are left out of the SCI.
 pub const DEFAULT_WARMUP: usize = 10;
@@ -12,15 +12,16 @@ pub const DEFAULT_WARMUP: usize = 10;
 /// (0-based steps; the paper writes `t = W+1..H`).
 ///
 /// # Errors
-/// [`Error::InvalidArgument`] when `H <= W` (nothing left after the warm-up) or a `c_t` is not
+/// [`InputError::InvalidArgument`] when `H <= W` (nothing left after the warm-up) or a `c_t` is not
 /// finite.
 pub fn sci(c: ArrayView1<'_, f64>, warmup: usize) -> Result<f64> {
     let h = c.len();
     if h <= warmup {
-        return Err(Error::InvalidArgument(format!(
+        return Err(InputError::InvalidArgument(format!(
             "an episode of H = {h} steps leaves no step after the warm-up W = {warmup}; \
              SCI needs H > W"
-        )));
+        ))
+        .into());
     }
     check_finite(c, "c")?;
     let tail = c.slice(ndarray::s![warmup..]);
@@ -29,10 +30,11 @@ pub fn sci(c: ArrayView1<'_, f64>, warmup: usize) -> Result<f64> {
 
 fn check_finite(x: ArrayView1<'_, f64>, name: &str) -> Result<()> {
     match x.iter().position(|v| !v.is_finite()) {
-        Some(t) => Err(Error::NonFinite {
+        Some(t) => Err(InputError::NonFinite {
             name: name.into(),
             location: format!("step {t}"),
-        }),
+        }
+        .into()),
         None => Ok(()),
     }
 }
@@ -78,37 +80,40 @@ pub struct MaskSummary {
 /// `SCI_t = 1 − c_t`.
 ///
 /// # Errors
-/// [`Error::InvalidArgument`] for an empty step set, a step at or past `H`, a tolerance that is
-/// not a positive finite number, or a non-finite `SCI_t`.
+/// [`InputError::InvalidArgument`] for an empty step set, a step at or past `H`, a tolerance that
+/// is not a positive finite number, or a non-finite `SCI_t`.
 pub fn mask_summary(sci_t: ArrayView1<'_, f64>, protocol: &MaskProtocol) -> Result<MaskSummary> {
     let h = sci_t.len();
     check_finite(sci_t, "stepwise SCI")?;
     if !(protocol.tolerance.is_finite() && protocol.tolerance > 0.0) {
-        return Err(Error::InvalidArgument(format!(
+        return Err(InputError::InvalidArgument(format!(
             "recovery tolerance must be a positive finite number, got {}",
             protocol.tolerance
-        )));
+        ))
+        .into());
     }
     let mean_at = |steps: &[usize], what: &str| -> Result<f64> {
         if steps.is_empty() {
-            return Err(Error::InvalidArgument(format!(
-                "the {what} step set is empty"
-            )));
+            return Err(
+                InputError::InvalidArgument(format!("the {what} step set is empty")).into(),
+            );
         }
         if let Some(&t) = steps.iter().find(|&&t| t >= h) {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "{what} step {t} is outside an episode of H = {h} steps"
-            )));
+            ))
+            .into());
         }
         Ok(steps.iter().map(|&t| sci_t[t]).sum::<f64>() / steps.len() as f64)
     };
     let sci_pre = mean_at(&protocol.pre, "pre-mask")?;
     let masked = mean_at(&protocol.mask, "mask")?;
     if protocol.release >= h {
-        return Err(Error::InvalidArgument(format!(
+        return Err(InputError::InvalidArgument(format!(
             "release step {} is outside an episode of H = {h} steps",
             protocol.release
-        )));
+        ))
+        .into());
     }
     let threshold = protocol.tolerance * sci_pre;
     let recovery_step = (protocol.release + 1..h).find(|&t| sci_t[t] <= threshold);
@@ -133,27 +138,30 @@ pub struct TaskMean {
 /// aggregation of rollout SCI ("within each task, then equally across tasks").
 ///
 /// # Errors
-/// [`Error::Shape`] when the lengths differ, [`Error::Empty`] for no values,
-/// [`Error::NonFinite`] for a NaN or infinite value.
+/// [`InputError::Shape`] when the lengths differ, [`InputError::Empty`] for no values,
+/// [`InputError::NonFinite`] for a NaN or infinite value.
 pub fn task_mean<S: AsRef<str>>(values: &[f64], tasks: &[S]) -> Result<TaskMean> {
     if values.len() != tasks.len() {
-        return Err(Error::Shape(format!(
+        return Err(InputError::Shape(format!(
             "got {} values but {} task labels; give one label per value",
             values.len(),
             tasks.len()
-        )));
+        ))
+        .into());
     }
     if values.is_empty() {
-        return Err(Error::Empty {
+        return Err(InputError::Empty {
             name: "values".into(),
             shape: vec![0],
-        });
+        }
+        .into());
     }
     if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-        return Err(Error::NonFinite {
+        return Err(InputError::NonFinite {
             name: "values".into(),
             location: format!("index {i}"),
-        });
+        }
+        .into());
     }
     let mut per_task: Vec<(String, f64, usize)> = Vec::new();
     for (&v, task) in values.iter().zip(tasks) {

@@ -5,7 +5,7 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use ndarray::{Array2, ArrayView1, ArrayView2, LinalgScalar};
 
-use crate::{Error, Result};
+use crate::{Error, InputError, Result};
 
 /// The float types the SCI accepts: `f32` and `f64`.
 pub trait Float: LinalgScalar + Send + Sync + Into<f64> + PartialOrd {
@@ -165,7 +165,7 @@ impl<T: Float> Tokens<T> {
     /// divided by its squared norm, into `energy: (d,)`.
     ///
     /// # Errors
-    /// [`Error::NonFinite`] or [`Error::ZeroNorm`] naming the first bad token.
+    /// [`InputError::NonFinite`] or [`InputError::ZeroNorm`] naming the first bad token.
     pub fn measure(
         &mut self,
         tokens: ArrayView2<'_, T>,
@@ -182,16 +182,16 @@ impl<T: Float> Tokens<T> {
             let normal = sq.is_finite() && sq > 1e-280;
             // Only extreme or non-finite tokens take the slower, scaled norm.
             let n = if normal { Some(sq.sqrt()) } else { norm(row) }.ok_or_else(|| {
-                Error::NonFinite {
+                Error::Input(InputError::NonFinite {
                     name: name.to_owned(),
                     location: location(m),
-                }
+                })
             })?;
             if n == 0.0 {
-                return Err(Error::ZeroNorm {
+                return Err(Error::Input(InputError::ZeroNorm {
                     name: name.to_owned(),
                     location: location(m),
-                });
+                }));
             }
             self.normal_range &= normal;
             // The token is in L1 now; a second loop keeps both vectorised.

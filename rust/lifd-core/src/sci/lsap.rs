@@ -10,7 +10,7 @@
 
 use ndarray::ArrayView2;
 
-use crate::{Error, Result};
+use crate::{InputError, Result};
 
 const NONE: usize = usize::MAX;
 
@@ -58,10 +58,11 @@ impl Workspace {
                 let x = if maximize { -x } else { x };
                 // +inf forbids a pair; NaN and -inf have no meaning as a cost.
                 if x.is_nan() || x == f64::NEG_INFINITY {
-                    return Err(Error::NonFinite {
+                    return Err(InputError::NonFinite {
                         name: "cost matrix".into(),
                         location: describe(r, c),
-                    });
+                    }
+                    .into());
                 }
                 self.cost.push(x);
             }
@@ -113,7 +114,7 @@ impl Workspace {
                 }
             }
             if row[at] == f64::INFINITY {
-                return Err(Error::Infeasible);
+                return Err(InputError::Infeasible.into());
             }
             self.u[i] = row[at];
             if self.row_for_col[at] == NONE {
@@ -160,7 +161,7 @@ impl Workspace {
             }
             let lowest = self.key.iter().copied().fold(f64::INFINITY, f64::min);
             if lowest == f64::INFINITY {
-                return Err(Error::Infeasible);
+                return Err(InputError::Infeasible.into());
             }
             let j = self.key.iter().position(|&k| k <= lowest).unwrap_or(0);
             min_val = lowest;
@@ -219,8 +220,8 @@ pub struct Assignment {
 /// sliced view is read in place.
 ///
 /// # Errors
-/// [`Error::NonFinite`] for NaN or `-inf` (`+inf` when maximising), [`Error::Infeasible`] when
-/// every complete assignment uses a forbidden pair. An empty matrix is a valid problem with an
+/// [`InputError::NonFinite`] for NaN or `-inf` (`+inf` when maximising), [`InputError::Infeasible`]
+/// when every complete assignment uses a forbidden pair. An empty matrix is a valid problem with an
 /// empty answer.
 pub fn linear_sum_assignment<T>(
     cost: ArrayView2<'_, T>,
@@ -283,10 +284,11 @@ pub fn solve_row_major(
     out: &mut Vec<usize>,
 ) -> Result<()> {
     if rows > cols || cost.len() != rows * cols {
-        return Err(Error::Shape(format!(
+        return Err(InputError::Shape(format!(
             "solve_row_major needs rows <= cols and rows*cols costs, got {rows}x{cols} with {}",
             cost.len()
-        )));
+        ))
+        .into());
     }
     workspace.load(
         rows,
@@ -306,6 +308,7 @@ mod tests {
     use ndarray::{array, Array2};
 
     use super::*;
+    use crate::Error;
 
     fn total(cost: &Array2<f64>, a: &Assignment) -> f64 {
         a.rows
@@ -398,7 +401,7 @@ mod tests {
         assert_eq!(a.cols, vec![1, 0]);
         let cost = array![[inf, inf], [2.0, inf]];
         let err = linear_sum_assignment(cost.view(), false, &mut Workspace::new()).unwrap_err();
-        assert_eq!(err, Error::Infeasible);
+        assert_eq!(err, Error::Input(InputError::Infeasible));
     }
 
     #[test]

@@ -3,7 +3,7 @@
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
-use crate::error::{Error, Result};
+use crate::{InputError, Result};
 
 /// A Cartesian pose as RTDE carries it (`actual_TCP_pose`, `target_TCP_pose`): position in
 /// metres and a rotation vector (unit axis times angle in radians, angle in `[0, pi]`), both in
@@ -42,14 +42,15 @@ impl Pose {
     /// The rigid transform this pose stands for.
     ///
     /// # Errors
-    /// [`Error::NonFinite`] for a non-finite component.
+    /// [`InputError::NonFinite`] for a non-finite component.
     pub fn to_isometry(&self) -> Result<Isometry3<f64>> {
         let values = self.to_array();
         if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-            return Err(Error::NonFinite {
+            return Err(InputError::NonFinite {
                 name: "pose".into(),
                 location: format!("component {i} of [x, y, z, rx, ry, rz]"),
-            });
+            }
+            .into());
         }
         Ok(Isometry3::from_parts(
             Translation3::from(self.position),

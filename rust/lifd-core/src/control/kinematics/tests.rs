@@ -200,7 +200,7 @@ fn joint_limits_exclude_solutions() {
         .unwrap();
     assert!(matches!(
         kin.inverse_nearest(&pose, &q),
-        Err(Error::InvalidArgument(_))
+        Err(Error::Input(InputError::InvalidArgument(_)))
     ));
     assert!(Kinematics::ur5e()
         .with_joint_limits([1.0; 6], [0.0; 6])
@@ -275,7 +275,7 @@ fn unreachable_and_non_finite_poses_are_errors() {
     let far = Isometry3::translation(2.0, 0.0, 0.3);
     assert!(matches!(
         kin.inverse(&far, 0.0),
-        Err(Error::InvalidArgument(_))
+        Err(Error::Input(InputError::InvalidArgument(_)))
     ));
     // Wrist centre on the base axis (flange pointing down at x = y = 0).
     let on_axis = Isometry3::from_parts(
@@ -284,25 +284,28 @@ fn unreachable_and_non_finite_poses_are_errors() {
     );
     assert!(matches!(
         kin.inverse(&on_axis, 0.0),
-        Err(Error::InvalidArgument(_))
+        Err(Error::Input(InputError::InvalidArgument(_)))
     ));
     let nan = Isometry3::translation(f64::NAN, 0.0, 0.3);
     assert!(matches!(
         kin.inverse(&nan, 0.0),
-        Err(Error::NonFinite { .. })
+        Err(Error::Input(InputError::NonFinite { .. }))
     ));
     let ok = kin.forward(&[0.1, -1.0, 1.0, -1.0, 1.0, 0.0]);
     assert!(matches!(
         kin.inverse(&ok, f64::INFINITY),
-        Err(Error::NonFinite { .. })
+        Err(Error::Input(InputError::NonFinite { .. }))
     ));
     let bad_q = [0.0, f64::NAN, 0.0, 0.0, 0.0, 0.0];
     assert!(matches!(
         kin.inverse_nearest(&ok, &bad_q),
-        Err(Error::NonFinite { .. })
+        Err(Error::Input(InputError::NonFinite { .. }))
     ));
     let pose = Pose::new([0.3, f64::INFINITY, 0.2], [0.0, 0.0, 0.0]);
-    assert!(matches!(pose.to_isometry(), Err(Error::NonFinite { .. })));
+    assert!(matches!(
+        pose.to_isometry(),
+        Err(Error::Input(InputError::NonFinite { .. }))
+    ));
 }
 
 #[test]

@@ -12,7 +12,7 @@
 
 use std::ops::RangeInclusive;
 
-use crate::{Error, Result};
+use crate::{Error, InputError, Result, RobotError};
 
 /// The `SCHED_FIFO` priorities Linux accepts.
 pub const RT_PRIORITY_RANGE: RangeInclusive<i32> = 1..=99;
@@ -20,36 +20,34 @@ pub const RT_PRIORITY_RANGE: RangeInclusive<i32> = 1..=99;
 /// Checks an optional real-time priority (`None`: normal scheduling).
 ///
 /// # Errors
-/// [`Error::InvalidArgument`] for a priority outside 1..=99.
+/// [`InputError::InvalidArgument`] for a priority outside 1..=99.
 pub fn validate(priority: Option<i32>) -> Result<()> {
     match priority {
-        Some(p) if !RT_PRIORITY_RANGE.contains(&p) => Err(Error::InvalidArgument(format!(
+        Some(p) if !RT_PRIORITY_RANGE.contains(&p) => Err(InputError::InvalidArgument(format!(
             "rt_priority must be a SCHED_FIFO priority in [{}, {}] (or None for normal \
              scheduling), got {p}",
             RT_PRIORITY_RANGE.start(),
             RT_PRIORITY_RANGE.end()
-        ))),
+        ))
+        .into()),
         _ => Ok(()),
     }
 }
 
 /// The error for a refused priority, naming what is missing.
 fn refused(priority: i32, why: &str) -> Error {
-    Error::Io {
-        path: "the lifd-rtde-loop thread".into(),
-        message: format!(
-            "cannot run at SCHED_FIFO priority {priority} ({why}): the process needs \
-             CAP_SYS_NICE (e.g. `setcap cap_sys_nice+ep` on the interpreter, or root) or an \
-             rtprio limit >= {priority} (`ulimit -r {priority}`, /etc/security/limits.conf); \
-             or connect with rt_priority=None for normal scheduling"
-        ),
+    RobotError::Priority {
+        priority,
+        why: why.to_owned(),
     }
+    .into()
 }
 
 /// Puts the calling thread under `SCHED_FIFO` at `priority` (1..=99).
 ///
 /// # Errors
-/// [`Error::InvalidArgument`] for a priority out of range; [`Error::Io`] naming the missing
+/// [`InputError::InvalidArgument`] for a priority out of range; [`RobotError::Priority`] naming the
+/// missing
 /// capability when the kernel refuses it.
 #[cfg(unix)]
 pub fn apply_to_current_thread(priority: i32) -> Result<()> {
@@ -61,7 +59,9 @@ pub fn apply_to_current_thread(priority: i32) -> Result<()> {
     let value = u8::try_from(priority)
         .ok()
         .and_then(|p| ThreadPriorityValue::try_from(p).ok())
-        .ok_or_else(|| Error::InvalidArgument(format!("rt_priority {priority} out of range")))?;
+        .ok_or_else(|| {
+            InputError::InvalidArgument(format!("rt_priority {priority} out of range"))
+        })?;
     let policy = ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo);
     set_thread_priority_and_policy(
         thread_native_id(),
@@ -78,7 +78,7 @@ pub fn apply_to_current_thread(priority: i32) -> Result<()> {
 /// Real-time priority is only implemented for Unix threads.
 ///
 /// # Errors
-/// Always [`Error::Io`]: not supported here.
+/// Always [`RobotError::Priority`]: not supported here.
 #[cfg(not(unix))]
 pub fn apply_to_current_thread(priority: i32) -> Result<()> {
     validate(Some(priority))?;
@@ -97,9 +97,9 @@ pub fn probe(priority: i32) -> Result<()> {
     std::thread::Builder::new()
         .name("lifd-rt-probe".into())
         .spawn(move || apply_to_current_thread(priority))
-        .map_err(|e| Error::State(format!("cannot start the priority probe thread: {e}")))?
+        .map_err(|e| RobotError::State(format!("cannot start the priority probe thread: {e}")))?
         .join()
-        .map_err(|_| Error::State("the priority probe thread panicked".into()))?
+        .map_err(|_| RobotError::State("the priority probe thread panicked".into()))?
 }
 
 #[cfg(test)]
@@ -114,7 +114,10 @@ mod tests {
         for bad in [0, 100, -1, i32::MIN, i32::MAX] {
             let err = validate(Some(bad)).expect_err("out of range");
             let text = err.to_string();
-            assert!(matches!(err, Error::InvalidArgument(_)), "{text}");
+            assert!(
+                matches!(err, Error::Input(InputError::InvalidArgument(_))),
+                "{text}"
+            );
             assert!(
                 text.contains("rt_priority") && text.contains(&bad.to_string()),
                 "{text}"
@@ -125,7 +128,7 @@ mod tests {
     #[test]
     fn applying_out_of_range_is_refused_before_the_system_call() {
         let err = apply_to_current_thread(0).expect_err("0 is not a FIFO priority");
-        assert!(matches!(err, Error::InvalidArgument(_)));
+        assert!(matches!(err, Error::Input(InputError::InvalidArgument(_))));
     }
 
     #[test]

@@ -5,7 +5,7 @@
 
 use crate::control::kinematics::{Joints, Kinematics, Pose};
 use crate::control::trajectory::JointLimits;
-use crate::{Error, Result};
+use crate::{Error, InputError, Result};
 
 /// What a 6-vector target means.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -20,14 +20,15 @@ impl TargetFrame {
     /// `"joint"` or `"tcp"`.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] for any other name.
+    /// [`InputError::InvalidArgument`] for any other name.
     pub fn parse(name: &str) -> Result<Self> {
         match name {
             "joint" => Ok(Self::Joint),
             "tcp" => Ok(Self::Tcp),
-            other => Err(Error::InvalidArgument(format!(
+            other => Err(InputError::InvalidArgument(format!(
                 "frame must be \"tcp\" or \"joint\", got {other:?}"
-            ))),
+            ))
+            .into()),
         }
     }
 }
@@ -52,20 +53,22 @@ impl Workspace {
     /// Checks that the bounds are finite and each minimum is below its maximum.
     ///
     /// # Errors
-    /// [`Error::NonFinite`] / [`Error::InvalidArgument`] naming the axis.
+    /// [`InputError::NonFinite`] / [`InputError::InvalidArgument`] naming the axis.
     pub fn validate(&self) -> Result<()> {
         for (i, axis) in ["x", "y", "z"].iter().enumerate() {
             let (lo, hi) = (self.min[i], self.max[i]);
             if !(lo.is_finite() && hi.is_finite()) {
-                return Err(Error::NonFinite {
+                return Err(InputError::NonFinite {
                     name: "workspace".into(),
                     location: format!("axis {axis}"),
-                });
+                }
+                .into());
             }
             if lo >= hi {
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "workspace {axis}: minimum {lo} m is not below maximum {hi} m"
-                )));
+                ))
+                .into());
             }
         }
         Ok(())
@@ -77,7 +80,7 @@ impl Workspace {
         (0..3).all(|i| p[i] >= self.min[i] - margin && p[i] <= self.max[i] + margin)
     }
 
-    /// [`Error::InvalidArgument`] unless `p` lies in the box; `what` names the point.
+    /// [`InputError::InvalidArgument`] unless `p` lies in the box; `what` names the point.
     ///
     /// # Errors
     /// As described.
@@ -85,7 +88,7 @@ impl Workspace {
         if self.contains(p, 0.0) {
             return Ok(());
         }
-        Err(Error::InvalidArgument(format!(
+        Err(InputError::InvalidArgument(format!(
             "{what} at ({:.4}, {:.4}, {:.4}) m is outside the workspace box x [{}, {}], \
              y [{}, {}], z [{}, {}] m",
             p[0],
@@ -97,26 +100,29 @@ impl Workspace {
             self.max[1],
             self.min[2],
             self.max[2]
-        )))
+        ))
+        .into())
     }
 }
 
 /// Checks that joint positions are finite and inside the position limits.
 ///
 /// # Errors
-/// [`Error::NonFinite`] or [`Error::InvalidArgument`] naming the joint.
+/// [`InputError::NonFinite`] or [`InputError::InvalidArgument`] naming the joint.
 pub fn check_joints(q: &Joints, limits: &JointLimits, what: &str) -> Result<()> {
     if let Some(i) = q.iter().position(|v| !v.is_finite()) {
-        return Err(Error::NonFinite {
+        return Err(InputError::NonFinite {
             name: what.into(),
             location: format!("element {i}"),
-        });
+        }
+        .into());
     }
     match (0..6).find(|&i| q[i] < limits.position_min[i] || q[i] > limits.position_max[i]) {
-        Some(i) => Err(Error::InvalidArgument(format!(
+        Some(i) => Err(InputError::InvalidArgument(format!(
             "{what}: joint {i} at {} rad is outside its limits [{}, {}]",
             q[i], limits.position_min[i], limits.position_max[i]
-        ))),
+        ))
+        .into()),
         None => Ok(()),
     }
 }
@@ -133,8 +139,8 @@ pub fn tcp_position(kin: &Kinematics, q: &Joints) -> [f64; 3] {
 /// limits); for joints the limits and the workspace box of the TCP they put.
 ///
 /// # Errors
-/// [`Error::NonFinite`] for NaN or inf, [`Error::InvalidArgument`] for a pose out of reach or
-/// out of the box, or joints out of limits.
+/// [`InputError::NonFinite`] for NaN or inf, [`InputError::InvalidArgument`] for a pose out of
+/// reach or out of the box, or joints out of limits.
 pub fn resolve(
     target: &[f64; 6],
     frame: TargetFrame,
@@ -144,10 +150,11 @@ pub fn resolve(
     workspace: &Workspace,
 ) -> Result<Joints> {
     if let Some(i) = target.iter().position(|v| !v.is_finite()) {
-        return Err(Error::NonFinite {
+        return Err(InputError::NonFinite {
             name: "target".into(),
             location: format!("element {i}"),
-        });
+        }
+        .into());
     }
     match frame {
         TargetFrame::Tcp => {
@@ -155,9 +162,9 @@ pub fn resolve(
             workspace.check(&p, "target TCP position")?;
             let iso = Pose::from_array(target).to_isometry()?;
             let q = kin.inverse_nearest(&iso, seed).map_err(|e| {
-                Error::InvalidArgument(format!(
+                Error::Input(InputError::InvalidArgument(format!(
                     "target TCP pose {target:?} is unreachable by the UR5e: {e}"
-                ))
+                )))
             })?;
             check_joints(&q, limits, "joints of the target TCP pose")?;
             Ok(q)
@@ -197,7 +204,10 @@ mod tests {
         let mut pose = Pose::from_isometry(&kin.forward(&HOME)).to_array();
         pose[3] = f64::NAN;
         let e = resolve(&pose, TargetFrame::Tcp, &HOME, &kin, &lim, &ws).unwrap_err();
-        assert!(matches!(e, Error::NonFinite { .. }), "{e}");
+        assert!(
+            matches!(e, Error::Input(InputError::NonFinite { .. })),
+            "{e}"
+        );
         // Inside the box but beyond the 0.85 m reach.
         let far = [0.85, 0.0, 0.85, 0.0, 3.1, 0.0];
         let e = resolve(&far, TargetFrame::Tcp, &HOME, &kin, &lim, &ws).unwrap_err();

@@ -11,7 +11,7 @@ use crate::control::protocol::ProtocolVersion;
 use crate::control::recipe::{FieldType, Recipe, Value};
 use crate::control::script::{self, MODE_HOLD};
 use crate::control::session::{ReadOutcome, Session};
-use crate::{Error, Result};
+use crate::{InputError, Result, RobotError};
 
 /// The output variables the loop reads, before the script's registers.
 const OUTPUTS: [(&str, FieldType); 8] = [
@@ -160,10 +160,11 @@ pub(super) fn start_session(
         // Protocol 1 streams at the controller's rate, whatever is asked for.
         let rate = session.controller_version().max_output_frequency();
         if (rate - cfg.frequency).abs() > 1e-9 {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "the controller speaks RTDE protocol 1 only, which streams at its own {rate} Hz; \
                  use frequency={rate}"
-            )));
+            ))
+            .into());
         }
     }
     let mut names: Vec<String> = OUTPUTS.iter().map(|(n, _)| (*n).to_owned()).collect();
@@ -178,10 +179,11 @@ pub(super) fn start_session(
         let deadline = Instant::now() + timeout;
         match session.read_newest(deadline, &mut io.values)? {
             ReadOutcome::Data { .. } => Ok(io.observe(clock.now())),
-            ReadOutcome::Timeout => Err(Error::Io {
-                path: format!("{}:{}", cfg.host, cfg.rtde_port),
+            ReadOutcome::Timeout => Err(RobotError::Connection {
+                addr: format!("{}:{}", cfg.host, cfg.rtde_port),
                 message: format!("no RTDE output package within {timeout:?}"),
-            }),
+            }
+            .into()),
         }
     };
     let first = read(&mut session, &mut io)?;
@@ -207,13 +209,14 @@ pub(super) fn start_session(
         }
         if start.elapsed() > super::SCRIPT_START_TIMEOUT {
             let messages = session.messages().join("; ");
-            return Err(Error::State(format!(
+            return Err(RobotError::Fault(format!(
                 "the lifd_servo program did not start within {:?} (runtime_state {}, script \
                  state {}); controller messages: [{messages}]",
                 super::SCRIPT_START_TIMEOUT,
                 obs.runtime_state,
                 obs.script_state
-            )));
+            ))
+            .into());
         }
     }
 }

@@ -9,7 +9,7 @@
 
 use super::{check_finite, check_time, JointLimits, JointTarget, DOF, TIME_EPS};
 use crate::control::kinematics::Joints;
-use crate::error::{Error, Result};
+use crate::{InputError, Result};
 
 /// One waypoint of a [`Schedule`]: joint positions to be at time `t`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -86,9 +86,10 @@ impl Schedule {
         check_time(t0, "t0")?;
         limits.check_position(&q0, "initial q")?;
         if capacity < 4 {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "a schedule needs room for at least 4 waypoints, got capacity {capacity}"
-            )));
+            ))
+            .into());
         }
         let mut knots = Vec::with_capacity(capacity);
         knots.push(Knot { t: t0, q: q0 });
@@ -105,15 +106,16 @@ impl Schedule {
     /// velocity limits).
     ///
     /// # Errors
-    /// [`Error::NonFinite`] or [`Error::InvalidArgument`] for a speed that is not in
+    /// [`InputError::NonFinite`] or [`InputError::InvalidArgument`] for a speed that is not in
     /// `(0, velocity limit]`.
     pub fn set_max_speed(&mut self, speed: Joints) -> Result<()> {
         check_finite(&speed, "max speed")?;
         if let Some(i) = (0..DOF).find(|&i| speed[i] <= 0.0 || speed[i] > self.limits.velocity[i]) {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "max speed of joint {i} must be in (0, {}], got {}",
                 self.limits.velocity[i], speed[i]
-            )));
+            ))
+            .into());
         }
         self.max_speed = speed;
         Ok(())
@@ -148,15 +150,16 @@ impl Schedule {
     /// longer if the speed limits need it. Returns the arrival time.
     ///
     /// # Errors
-    /// [`Error::NonFinite`] / [`Error::InvalidArgument`] for a non-finite or out-of-limit target,
-    /// a non-finite `now` or a negative or non-finite duration. The plan is then unchanged.
+    /// [`InputError::NonFinite`] / [`InputError::InvalidArgument`] for a non-finite or out-of-limit
+    /// target, a non-finite `now` or a negative or non-finite duration. The plan is then unchanged.
     pub fn servo(&mut self, target: &Joints, duration: f64, now: f64) -> Result<f64> {
         self.limits.check_position(target, "servo target")?;
         check_time(now, "now")?;
         if !(duration.is_finite() && duration >= 0.0) {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "servo duration must be finite and >= 0, got {duration}"
-            )));
+            ))
+            .into());
         }
         self.trim(now, now)?;
         let from = self.knots[self.knots.len() - 1].q;
@@ -169,8 +172,9 @@ impl Schedule {
     /// Adds a waypoint to be reached at time `t` (see the type's docs for what is kept).
     ///
     /// # Errors
-    /// [`Error::NonFinite`] / [`Error::InvalidArgument`] for a non-finite or out-of-limit target,
-    /// non-finite times, or a plan that would exceed its capacity. The plan is then unchanged.
+    /// [`InputError::NonFinite`] / [`InputError::InvalidArgument`] for a non-finite or out-of-limit
+    /// target, non-finite times, or a plan that would exceed its capacity. The plan is then
+    /// unchanged.
     pub fn schedule_waypoint(
         &mut self,
         target: &Joints,
@@ -285,10 +289,11 @@ impl Schedule {
             .filter(|k| k.t > start + TIME_EPS && k.t < end - TIME_EPS)
             .count();
         if inside + 3 > self.capacity {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "the schedule holds at most {} waypoints",
                 self.capacity
-            )));
+            ))
+            .into());
         }
         let (q_start, _) = self.sample(start);
         let (q_end, _) = self.sample(end);
@@ -326,6 +331,7 @@ impl Schedule {
 mod tests {
     use super::super::test_support::{moved, schedule, HOME};
     use super::*;
+    use crate::Error;
 
     #[test]
     fn past_waypoints_are_ignored() {
@@ -430,11 +436,11 @@ mod tests {
         nan[5] = f64::NAN;
         assert!(matches!(
             plan.schedule_waypoint(&nan, 2.0, 0.1),
-            Err(Error::NonFinite { .. })
+            Err(Error::Input(InputError::NonFinite { .. }))
         ));
         assert!(matches!(
             plan.servo(&nan, 1.0, 0.1),
-            Err(Error::NonFinite { .. })
+            Err(Error::Input(InputError::NonFinite { .. }))
         ));
         assert!(plan.schedule_waypoint(&moved(0, 7.0), 2.0, 0.1).is_err());
         assert!(plan.schedule_waypoint(&HOME, f64::NAN, 0.1).is_err());
@@ -453,7 +459,10 @@ mod tests {
                 break;
             }
         }
-        assert!(matches!(last, Err(Error::InvalidArgument(_))));
+        assert!(matches!(
+            last,
+            Err(Error::Input(InputError::InvalidArgument(_)))
+        ));
         assert!(plan.knots().len() <= 8);
         assert!(Schedule::with_capacity(HOME, 0.0, &JointLimits::ur5e(), 2).is_err());
     }

@@ -8,7 +8,7 @@ use rsruckig::prelude::{
 
 use super::{check_time, JointLimits, JointState, JointTarget, Schedule, DOF};
 use crate::control::kinematics::Joints;
-use crate::error::{Error, Result};
+use crate::{InputError, Result};
 
 /// What the streamer is asked to do.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -66,9 +66,10 @@ impl Streamer {
     pub fn new(limits: JointLimits, dt: f64, q0: Joints, t0: f64) -> Result<Self> {
         limits.validate()?;
         if !(dt.is_finite() && dt > 0.0) {
-            return Err(Error::InvalidArgument(format!(
+            return Err(InputError::InvalidArgument(format!(
                 "control period dt must be positive and finite, got {dt}"
-            )));
+            ))
+            .into());
         }
         check_time(t0, "t0")?;
         limits.check_position(&q0, "initial q")?;
@@ -123,7 +124,7 @@ impl Streamer {
     /// are read against the new clock.
     ///
     /// # Errors
-    /// [`Error::NonFinite`] for a non-finite `t`.
+    /// [`InputError::NonFinite`] for a non-finite `t`.
     pub fn set_time(&mut self, t: f64) -> Result<()> {
         check_time(t, "t")?;
         self.t0 = t;
@@ -193,7 +194,7 @@ impl Streamer {
     /// commanded state if the target differs from the current one.
     ///
     /// # Errors
-    /// [`Error::NonFinite`] for NaN or infinite values, [`Error::InvalidArgument`] for a
+    /// [`InputError::NonFinite`] for NaN or infinite values, [`InputError::InvalidArgument`] for a
     /// position outside the limits or a velocity above them. The goal is then unchanged.
     pub fn set_target(&mut self, target: &JointTarget) -> Result<()> {
         self.limits.check_position(&target.q, "target q")?;
@@ -243,7 +244,7 @@ impl Streamer {
     /// Advances one control period and returns the new commanded state.
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] only when Ruckig finds no trajectory even for braking (it
+    /// [`InputError::InvalidArgument`] only when Ruckig finds no trajectory even for braking (it
     /// does not happen with valid limits); the state then stays where it was.
     pub fn update(&mut self) -> Result<JointState> {
         let goal = self.goal;
@@ -301,15 +302,17 @@ impl Streamer {
             Ok(RuckigResult::Finished) => true,
             Ok(other) => {
                 self.plan = None;
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "trajectory generation failed even for braking: {other:?}"
-                )));
+                ))
+                .into());
             }
             Err(e) => {
                 self.plan = None;
-                return Err(Error::InvalidArgument(format!(
+                return Err(InputError::InvalidArgument(format!(
                     "trajectory generation failed even for braking: {e}"
-                )));
+                ))
+                .into());
             }
         };
         self.finished = finished;
@@ -410,6 +413,7 @@ fn to_joints(v: &DataArrayOrVec<f64, DOF>) -> Joints {
 mod tests {
     use super::super::test_support::{assert_within_limits, random_joints, Rng, HOME};
     use super::*;
+    use crate::Error;
 
     #[test]
     fn random_retargeting_respects_all_limits() {
@@ -539,21 +543,24 @@ mod tests {
         nan[2] = f64::NAN;
         assert!(matches!(
             s.set_target(&JointTarget::position(nan)),
-            Err(Error::NonFinite { .. })
+            Err(Error::Input(InputError::NonFinite { .. }))
         ));
         let mut out = HOME;
         out[0] = 7.0;
         assert!(matches!(
             s.set_target(&JointTarget::position(out)),
-            Err(Error::InvalidArgument(_))
+            Err(Error::Input(InputError::InvalidArgument(_)))
         ));
         let fast = JointTarget::position(HOME).with_velocity([4.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
         assert!(matches!(
             s.set_target(&fast),
-            Err(Error::InvalidArgument(_))
+            Err(Error::Input(InputError::InvalidArgument(_)))
         ));
         let late = JointTarget::position(HOME).arriving_at(f64::INFINITY);
-        assert!(matches!(s.set_target(&late), Err(Error::NonFinite { .. })));
+        assert!(matches!(
+            s.set_target(&late),
+            Err(Error::Input(InputError::NonFinite { .. }))
+        ));
         assert!(s.step(&JointTarget::position(out)).is_err());
         for _ in 0..10 {
             assert_eq!(s.update().unwrap().q, HOME);
