@@ -14,7 +14,7 @@ from lifd.errors import InvalidDtypeError, NonFiniteError, ShapeError
 from lifd.look import dpt
 from lifd.look.vggt import GeoVGGT
 
-ART = Path(__file__).resolve().parents[1] / "artifacts" / "vggt"
+ART = Path(__file__).resolve().parents[2] / "artifacts" / "vggt"
 DENSE = {"atol": 2e-5, "rtol": 1e-4}
 TRACK = {"atol": 1e-4, "rtol": 1e-4}
 

@@ -2,7 +2,7 @@ import json
 
 import numpy as np
 import pytest
-from test_eval_standins import BASE, FakeEnvSpec, StandInFactory, StandInPolicy, teacher
+from eval_standins import BASE, FakeEnvSpec, StandInFactory, StandInPolicy, teacher
 
 from lifd.data.schema import DemoReader
 from lifd.envs.occlusion import RoiMask, default_tolerance

@@ -3,7 +3,7 @@ the environment has none; and the UR5e environment's distance itself."""
 
 import numpy as np
 import pytest
-from test_eval_standins import FakeEnv, FakeEnvSpec, StandInPolicy
+from eval_standins import FakeEnv, FakeEnvSpec, StandInPolicy
 
 from lifd.eval.report import summarize
 from lifd.eval.rollout import run_rollout

@@ -1,7 +1,8 @@
 """Stand-ins for the evaluation tests: a tiny environment, a policy with a fake memory, a teacher.
 
-Other ``test_eval_*`` modules import them (they are module-level, so spawned workers can unpickle
-them). The tests here pin the stand-ins' own arithmetic, which the other tests rely on.
+Tests import them from here (``tests/support`` is on the test path; module-level, so spawned
+workers can unpickle them); ``tests/unit/eval/test_eval_standins.py`` pins their own
+arithmetic, which the other tests rely on.
 
 - ``FakeEnv``: 32x32 white images; proprio ``[t, 0, 0]``; a 2-d action. The task succeeds when,
   at step ``check_step``, ``action[0] >= threshold``; the episode ends then or at ``max_steps``.
@@ -16,7 +17,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import pytest
 
 from lifd.eval.envs import StepOutcome
 
@@ -129,24 +129,3 @@ class StandInFactory:
 
     def __call__(self, env):
         return StandInPolicy(self.rate, self.nan_at)
-
-
-def test_stand_in_belief_drops_at_once_and_recovers_by_rate():
-    p = StandInPolicy(rate=0.25)
-    p.reset("x")
-    white = np.full((4, 4, 3), 255, np.uint8)
-    half = white.copy()
-    half[:2] = 128
-    assert p.act({"rgb": half})[0] == pytest.approx(0.5)
-    assert p.act({"rgb": white})[0] == pytest.approx(0.75)
-    assert p.act({"rgb": white})[0] == pytest.approx(1.0)
-    assert p.act({"rgb": white})[0] == pytest.approx(1.0)
-
-
-def test_fake_env_succeeds_only_at_the_check_step():
-    env = FakeEnvSpec(check_step=1, max_steps=5).make("A")
-    env.reset(0)
-    assert not env.step(np.array([1.0, 0.0])).success  # step 0
-    out = env.step(np.array([1.0, 0.0]))  # step 1
-    assert out.success
-    assert out.done

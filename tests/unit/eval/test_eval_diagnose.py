@@ -2,7 +2,7 @@ import json
 
 import numpy as np
 import pytest
-from test_eval_standins import BASE, FakeEnvSpec, StandInFactory, teacher
+from eval_standins import BASE, FakeEnvSpec, StandInFactory, teacher
 
 from lifd.envs.occlusion import RoiMask
 from lifd.errors import ConfigError

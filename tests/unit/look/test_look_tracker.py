@@ -18,7 +18,7 @@ from lifd.errors import (
 )
 from lifd.look.tracker import Tracker
 
-ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts" / "vggt"
+ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts" / "vggt"
 PREFIX = "track_head.tracker."
 TINY = {"latent_dim": 16, "hidden_size": 32, "corr_levels": 4, "corr_radius": 2}
 ONE_B = {"latent_dim": 128, "hidden_size": 384, "corr_levels": 7, "corr_radius": 4}

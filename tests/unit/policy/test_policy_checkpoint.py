@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from test_eval_standins import FakeEnvSpec
+from eval_standins import FakeEnvSpec
 
 from lifd.errors import CheckpointError, ConfigError
 from lifd.eval.policies import PolicySpec

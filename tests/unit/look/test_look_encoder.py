@@ -13,7 +13,7 @@ from lifd.config import preset
 from lifd.errors import NonFiniteError, ShapeError
 from lifd.look.encoder import LookEncoder
 
-ART = Path(__file__).resolve().parents[1] / "artifacts" / "vggt"
+ART = Path(__file__).resolve().parents[2] / "artifacts" / "vggt"
 
 
 @pytest.fixture(scope="module")

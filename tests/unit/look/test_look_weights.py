@@ -14,7 +14,7 @@ from lifd.look.encoder import LookEncoder
 from lifd.look.vggt import GeoVGGT
 from lifd.look.weights import load_vggt, load_vggt_weights, read_state_dict
 
-ART = Path(__file__).resolve().parents[1] / "artifacts" / "vggt"
+ART = Path(__file__).resolve().parents[2] / "artifacts" / "vggt"
 WEIGHTS = ART / "tiny_reference_weights.safetensors"
 
 
