@@ -67,11 +67,6 @@ _TORQUE: tuple[float, ...] = tuple(ur5e.TORQUE_LIMITS.tolist())
 
 # --- kinematics in plain floats -----------------------------------------------------------------
 
-_DH = tuple(
-    (a, d, math.cos(al), math.sin(al))
-    for a, d, al in zip(ur5e.DH_A, ur5e.DH_D, ur5e.DH_ALPHA, strict=True)
-)
-
 
 def _mat_mul(a: Mat3, b: Mat3) -> Mat3:
     return [
@@ -86,36 +81,6 @@ def _mat_vec(a: Mat3, v: Sequence[float]) -> Vec:
 
 def _cross(a: Sequence[float], b: Sequence[float]) -> Vec:
     return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-
-
-def dh_chain(q: Sequence[float]) -> tuple[list[Mat3], list[Vec]]:
-    """The standard-DH chain of `lifd.envs.ur5e.model` (its DH_A/DH_D/DH_ALPHA) in plain floats.
-
-    Equals ``model.dh_frames`` to rounding, at a fraction of numpy's cost on 6 joints.
-
-    Args:
-        q: (6,) joint angles [rad].
-
-    Returns:
-        Rotations and origins of DH frames 0..6 (7 each) in the base frame.
-    """
-    r00, r01, r02, r10, r11, r12, r20, r21, r22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
-    px = py = pz = 0.0
-    rots: list[Mat3] = [[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]]
-    poss: list[Vec] = [[0.0, 0.0, 0.0]]
-    for qi, (a, d, ca, sa) in zip(q, _DH, strict=True):
-        ct, st = math.cos(qi), math.sin(qi)
-        # R <- R Rz(q) Rx(alpha); p <- p + R (a cos q, a sin q, d), row by row
-        x0, y0 = r00 * ct + r01 * st, r01 * ct - r00 * st
-        x1, y1 = r10 * ct + r11 * st, r11 * ct - r10 * st
-        x2, y2 = r20 * ct + r21 * st, r21 * ct - r20 * st
-        px, py, pz = px + a * x0 + d * r02, py + a * x1 + d * r12, pz + a * x2 + d * r22
-        r00, r01, r02 = x0, ca * y0 + sa * r02, ca * r02 - sa * y0
-        r10, r11, r12 = x1, ca * y1 + sa * r12, ca * r12 - sa * y1
-        r20, r21, r22 = x2, ca * y2 + sa * r22, ca * r22 - sa * y2
-        rots.append([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]])
-        poss.append([px, py, pz])
-    return rots, poss
 
 
 def rotvec_to_matrix(rv: Sequence[float]) -> Mat3:
@@ -171,8 +136,8 @@ class Kinematics:
         self._p_off = off[:3]
 
     def tcp(self, q: Sequence[float]) -> tuple[list[Mat3], list[Vec], Mat3, Vec]:
-        """DH chain (see `dh_chain`) plus the TCP rotation and position, base frame."""
-        rots, poss = dh_chain(q)
+        """DH chain (`lifd.envs.ur5e.model.dh_chain`) plus the TCP rotation and position."""
+        rots, poss = ur5e.dh_chain(q)
         r6, p6 = rots[6], poss[6]
         off = _mat_vec(r6, self._p_off)
         return rots, poss, _mat_mul(r6, self._r_off), [p6[i] + off[i] for i in range(3)]

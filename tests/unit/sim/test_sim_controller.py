@@ -24,12 +24,16 @@ DT = 0.0005
 # --- kinematics ---------------------------------------------------------------------------------
 
 
-def test_dh_chain_equals_model_dh_frames():
+def test_the_python_chain_equals_the_rust_forward_kinematics():
+    """The one Python FK (`model.dh_chain`) against the Rust solver's, an independent code."""
+    from lifd import _core
+
     for q in RNG.uniform(-2 * np.pi, 2 * np.pi, (50, 6)):
-        rots, poss = sr.dh_chain(q)
-        frames = ur5e.dh_frames(q)
-        np.testing.assert_allclose(np.array(rots), frames[:, :3, :3], atol=1e-12)
-        np.testing.assert_allclose(np.array(poss), frames[:, :3, 3], atol=1e-12)
+        rots, poss = ur5e.dh_chain(q.tolist())
+        flange = ur5e.ur_pose_to_matrix(_core.ur5e_forward(q.tolist()))
+        np.testing.assert_allclose(np.array(rots[6]), flange[:3, :3], atol=1e-12)
+        np.testing.assert_allclose(np.array(poss[6]), flange[:3, 3], atol=1e-12)
+        assert ur5e.dh_frames(q).shape == (7, 4, 4)
 
 
 def test_tcp_pose_equals_model_forward_kinematics():

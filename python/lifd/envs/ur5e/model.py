@@ -245,25 +245,43 @@ class UR5eHandles:
     pad_geom_ids: IntArray
 
 
-# --- pure-numpy reference kinematics ---------------------------------------------------------
+# --- kinematics ----------------------------------------------------------------------------------
+
+_DH = tuple(
+    (a, d, math.cos(al), math.sin(al)) for a, d, al in zip(DH_A, DH_D, DH_ALPHA, strict=True)
+)
 
 
-def dh_transform(theta: float, d: float, a: float, alpha: float) -> FloatArray:
-    """One standard-DH link transform ``Rz(theta) Tz(d) Tx(a) Rx(alpha)``.
+def dh_chain(q: Sequence[float]) -> tuple[list[list[list[float]]], list[list[float]]]:
+    """The standard-DH chain (DH_A / DH_D / DH_ALPHA) in plain floats: lifd's one Python FK.
+
+    Plain floats because the simulated controller evaluates it every tick, where numpy's
+    per-call overhead on 6 joints would dominate; `dh_frames` and `dh_forward` wrap it. The
+    tests check it against MuJoCo's chain and the Rust solver (``lifd._core.ur5e_forward``).
+
+    Args:
+        q: (6,) joint angles [rad].
 
     Returns:
-        (4, 4) homogeneous transform of frame i in frame i-1.
+        Rotations and origins of DH frames 0..6 (7 each) in the base frame.
     """
-    ct, st = math.cos(theta), math.sin(theta)
-    ca, sa = math.cos(alpha), math.sin(alpha)
-    return np.array(
-        [
-            [ct, -st * ca, st * sa, a * ct],
-            [st, ct * ca, -ct * sa, a * st],
-            [0.0, sa, ca, d],
-            [0.0, 0.0, 0.0, 1.0],
-        ]
-    )
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
+    px = py = pz = 0.0
+    rots: list[list[list[float]]] = [[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]]
+    poss: list[list[float]] = [[0.0, 0.0, 0.0]]
+    for qi, (a, d, ca, sa) in zip(q, _DH, strict=True):
+        ct, st = math.cos(qi), math.sin(qi)
+        # R <- R Rz(q) Rx(alpha); p <- p + R (a cos q, a sin q, d), row by row
+        x0, y0 = r00 * ct + r01 * st, r01 * ct - r00 * st
+        x1, y1 = r10 * ct + r11 * st, r11 * ct - r10 * st
+        x2, y2 = r20 * ct + r21 * st, r21 * ct - r20 * st
+        px, py, pz = px + a * x0 + d * r02, py + a * x1 + d * r12, pz + a * x2 + d * r22
+        r00, r01, r02 = x0, ca * y0 + sa * r02, ca * r02 - sa * y0
+        r10, r11, r12 = x1, ca * y1 + sa * r12, ca * r12 - sa * y1
+        r20, r21, r22 = x2, ca * y2 + sa * r22, ca * r22 - sa * y2
+        rots.append([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]])
+        poss.append([px, py, pz])
+    return rots, poss
 
 
 def ur_pose_to_matrix(pose: Sequence[float] | FloatArray) -> FloatArray:
@@ -330,7 +348,7 @@ def matrix_to_ur_pose(transform: FloatArray) -> FloatArray:
 
 
 def dh_frames(q: Sequence[float] | FloatArray) -> FloatArray:
-    """All DH frames of the arm in its base frame.
+    """All DH frames of the arm in its base frame (`dh_chain` as arrays).
 
     Args:
         q: (6,) joint angles [rad].
@@ -341,10 +359,10 @@ def dh_frames(q: Sequence[float] | FloatArray) -> FloatArray:
     qa = np.asarray(q, dtype=np.float64)
     if qa.shape != (6,):
         raise ValueError(f"q must have shape (6,), got {qa.shape}")
-    frames = np.empty((7, 4, 4))
-    frames[0] = np.eye(4)
-    for i in range(6):
-        frames[i + 1] = frames[i] @ dh_transform(float(qa[i]), DH_D[i], DH_A[i], DH_ALPHA[i])
+    rots, poss = dh_chain(qa.tolist())
+    frames = np.tile(np.eye(4), (7, 1, 1))
+    frames[:, :3, :3] = np.asarray(rots)
+    frames[:, :3, 3] = np.asarray(poss)
     return frames
 
 
