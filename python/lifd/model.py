@@ -105,6 +105,8 @@ class LifdModel(nn.Module):
         action_std: (A,) buffer, their standard deviation (1 until set).
         proprio_mean: (P,) buffer, mean of the proprioception (0 until set).
         proprio_std: (P,) buffer, its standard deviation (1 until set).
+        trained_with: what the policy was trained with, from the record (None: not recorded;
+            `lifd.policy.trained`).
     """
 
     action_mean: Tensor
@@ -130,6 +132,7 @@ class LifdModel(nn.Module):
         self.register_buffer("action_std", torch.ones(a))
         self.register_buffer("proprio_mean", torch.zeros(p))
         self.register_buffer("proprio_std", torch.ones(p))
+        self.trained_with: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------------------------------
     # Forward paths
@@ -372,12 +375,17 @@ class LifdModel(nn.Module):
         if self.encoder.lora is not None:
             self.encoder.lora.merge()
 
-    def save(self, directory: str | os.PathLike[str]) -> Path:
+    def save(
+        self, directory: str | os.PathLike[str], *, trained_with: dict[str, Any] | None = None
+    ) -> Path:
         """Write the model folder: weights, config and the checkpoint record, each atomically.
 
         Args:
             directory: the folder (created with its parents if missing); files already there
                 are replaced.
+            trained_with: what the policy was trained with, stored in the record under
+                ``trained_with`` (`lifd.policy.trained.TrainedWith.to_dict`); None keeps
+                :attr:`trained_with` (None too: no such entry).
 
         Returns:
             The folder.
@@ -393,7 +401,11 @@ class LifdModel(nn.Module):
             )
         out = Path(directory)
         out.mkdir(parents=True, exist_ok=True)
+        if trained_with is not None:
+            self.trained_with = dict(trained_with)
         record = self._record()
+        if self.trained_with is not None:
+            record["trained_with"] = self.trained_with
         save_tensors_atomic(
             self.state_dict(), out / WEIGHTS_FILE, {"lifd_format": str(CHECKPOINT_FORMAT)}
         )
@@ -450,6 +462,8 @@ class LifdModel(nn.Module):
         state = _read_tensors(folder / WEIGHTS_FILE, map_location)
         _check_state(model.state_dict(), state, where)
         model.load_state_dict(state, strict=True)
+        trained = record.get("trained_with")
+        model.trained_with = dict(trained) if isinstance(trained, dict) else None
         return model.to(map_location).eval()
 
     def _record(self) -> dict[str, Any]:
