@@ -44,6 +44,7 @@ from lifd.sci import scene_contradiction
 from lifd.train.loop import train_loop
 from lifd.train.options import RunOptions, StoreOptions
 from lifd.train.parts import fresh_imagine, run_report, scored_episodes, setup_run
+from lifd.train.statistics import set_imagine_statistics
 from lifd.train.windows import TrainData, WindowBatch
 
 __all__ = [
@@ -268,8 +269,7 @@ def train_imagine(
     imagine = fresh_imagine(config).to(where.device).train()
     held = scored_episodes(data)
     fresh = evaluate_imagine(imagine, data, held)["sci"] if evaluate else None
-    imagine.set_target_statistics(data.train_targets())
-    imagine.set_condition_statistics(data.train_lst())
+    set_imagine_statistics(imagine, data)
     before = evaluate_imagine(imagine, data, held) if evaluate else {}
     if fresh is not None:
         before["sci_fresh"] = fresh

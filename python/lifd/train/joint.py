@@ -15,9 +15,18 @@ Our readings, where the paper leaves the coupling open:
   targets move with the teacher as in BYOL; the EMA follows the scheduled beta after each step.
 - The distillation term sees S view sets drawn from training episodes independently of the
   windows (S = B), with subsets of the scheduled curriculum size k.
-- The policy reads a one-step completion ``Ŝ_t = X_0 + v_theta(X_0, 0, C_t(0))`` (one Euler
-  step of the conditional field from noise, J = 1), which keeps the policy's gradient flowing
-  into the flow and the memory; the deployed policy still integrates J steps.
+- The policy reads completions sampled as Staged's policy reads them: J = ``scene_steps`` Euler
+  steps (Staged's default 4) of the guided field (w = the config's ``guidance_weight``) from
+  noise, here with gradient, so the policy's loss also flows into the flow and the memory.
+  (An earlier reading used one conditional step, J = 1, which made Joint's policy train on
+  other scenes than Staged's: a confound of the Staged-vs-Joint comparison.)
+- The standardisations (condition, target and scene statistics, :mod:`lifd.train.statistics`)
+  are those Staged sets, computed by the same functions from the same training episodes, with
+  the parts as they are at step 0 (the fresh teacher's targets; the scenes of the fresh
+  Imagine with its statistics set, J = ``scene_steps``), and fixed for the run. Staged
+  computes the target and scene statistics after the upstream stage is trained; Joint has no
+  such point, and moving the statistics while the flow learns in their space would change the
+  space it learns in.
 - Under ``film_only`` (no completion objective, :mod:`lifd.imagine.model`) the RF term is absent
   (``rf`` logs 0): the readout's scene, with gradient, feeds the policy, so memory, fusion and
   readout learn from the policy's loss alone.
@@ -48,6 +57,7 @@ from lifd.config import save as save_config
 from lifd.do.policy import chunk_loss
 from lifd.errors import InvalidInputError
 from lifd.files import save_tensors_atomic
+from lifd.imagine.flow import cfg_combine, euler_integrate
 from lifd.imagine.model import Imagine, ImagineContext
 from lifd.look.teacher import Teacher, curriculum_level, ema_beta, sample_subsets
 from lifd.train.cache import build_scenes, build_targets, module_fingerprint
@@ -64,6 +74,13 @@ from lifd.train.parts import (
     setup_run,
 )
 from lifd.train.policy import PolicyParts, chunking, evaluate_policy, fresh_policy
+from lifd.train.statistics import (
+    scene_cache,
+    set_imagine_statistics,
+    set_scene_statistics,
+    store_trained_with,
+    target_cache,
+)
 from lifd.train.teacher import evaluate_teacher
 from lifd.train.windows import TrainData, WindowBatch
 
@@ -118,12 +135,24 @@ class JointObjective(nn.Module):
     """The summed objective (a module, for DDP)."""
 
     def __init__(
-        self, parts: JointParts, lambda_tv: float, reconstruction_weight: float = 0.0
+        self,
+        parts: JointParts,
+        lambda_tv: float,
+        reconstruction_weight: float = 0.0,
+        *,
+        scene_steps: int = 4,
+        cfg_weight: float | None = None,
     ) -> None:
         super().__init__()
+        if scene_steps < 1:
+            raise InvalidInputError(f"scene_steps must be >= 1, got {scene_steps}")
         self.parts = parts
         self.lambda_tv = lambda_tv
         self.reconstruction_weight = reconstruction_weight
+        self.scene_steps = scene_steps
+        self.cfg_weight = (
+            parts.imagine.config.guidance_weight if cfg_weight is None else float(cfg_weight)
+        )
 
     def forward(
         self, batch: JointBatch, generator: torch.Generator
@@ -151,7 +180,9 @@ class JointObjective(nn.Module):
                 )
                 rf = rf + part * n
                 count += n
-            scenes.append(_one_step_scene(imagine, ctx, generator))
+            scenes.append(
+                _completed_scene(imagine, ctx, generator, self.scene_steps, self.cfg_weight)
+            )
         rf = rf / max(count, 1)
         scene = torch.stack(scenes, dim=1)
         pred, recon = policy.predict_and_reconstruct(scene, win.proprio, win.language, generator)
@@ -175,16 +206,35 @@ class JointObjective(nn.Module):
         }
 
 
-def _one_step_scene(imagine: Imagine, ctx: ImagineContext, generator: torch.Generator) -> Tensor:
-    """``X_0 + v(X_0, 0, C_t(0))`` (one conditional Euler step), or the FiLM-only readout."""
+def _completed_scene(
+    imagine: Imagine,
+    ctx: ImagineContext,
+    generator: torch.Generator,
+    steps: int,
+    weight: float,
+) -> Tensor:
+    """``Ŝ_t``: J Euler steps of the guided field from noise, with gradient (or FiLM-only's).
+
+    The same integration as :meth:`Imagine.sample` (``u_j = j / J``, eq. 15's guidance with
+    the null condition when w > 0), on the reference path so that autograd sees it.
+    """
     b = ctx.lst.shape[0]
     if imagine.film_only:
         return imagine.film_scene(ctx)
+    assert imagine.dit is not None
+    dit, fusion = imagine.dit, imagine.fusion
     shape = (b, imagine.num_scene_tokens, imagine.dim)
     x0 = torch.randn(shape, generator=generator, device=ctx.lst.device, dtype=ctx.lst.dtype)
-    u0 = torch.zeros(b, device=ctx.lst.device, dtype=ctx.lst.dtype)
-    scene: Tensor = x0 + imagine.velocity(x0, u0, ctx)
-    return imagine.from_flow_space(scene)
+
+    def field(x: Tensor, _j: int, u: float) -> Tensor:
+        us = torch.full((b,), u, device=x.device, dtype=x.dtype)
+        v_cond = imagine.velocity(x, us, ctx)
+        if weight == 0.0:
+            return v_cond
+        v_uncond: Tensor = dit(x, imagine.time(us), fusion.null_condition(b))
+        return cfg_combine(v_cond, v_uncond, weight)
+
+    return imagine.from_flow_space(euler_integrate(field, x0, steps))
 
 
 class JointBatches:
@@ -279,6 +329,25 @@ def _evaluate(
     return metrics
 
 
+def _set_statistics(
+    config: LifdConfig,
+    parts: JointParts,
+    frames: Path,
+    views: Path,
+    held_out: float,
+    scene_steps: int,
+    progress: bool,
+) -> None:
+    """Staged's three standardisations, from the parts at step 0 (module docstring)."""
+    imagine, seed = parts.imagine, config.train.seed
+    # FiLM-only has no target statistics (its tokens are in a space of their own), as in Staged.
+    targets = None if imagine.film_only else target_cache(frames, views, parts.teacher)
+    set_imagine_statistics(imagine, TrainData(frames, targets, held_out=held_out, seed=seed))
+    scenes = scene_cache(frames, imagine, config, scene_steps, progress=progress)
+    split = TrainData(frames, None, scenes, held_out=held_out, seed=seed)
+    set_scene_statistics(parts.policy.readout, split)
+
+
 def train_joint(
     config: LifdConfig,
     store: str | os.PathLike[str],
@@ -300,7 +369,8 @@ def train_joint(
             progress, process group, stop_after, evaluate).
         demos: how the demo store is read (`StoreOptions`: window, held-out fraction,
             language encoder, cache folder).
-        scene_steps: J of the scenes the held-out policy score reads.
+        scene_steps: J of the completions the policy trains on and the held-out policy score
+            reads (Staged's default, 4), also the scene statistics' J.
 
     Returns:
         A :class:`JointRun`.
@@ -345,10 +415,15 @@ def train_joint(
     views = data.view_lst(caches.views)
     teacher = fresh_teacher(config)
     parts = JointParts(teacher, fresh_imagine(config), fresh_policy(config, data.normalizer()))
-    # E is frozen, so the LST statistics hold for the whole run; the scene tokens move with the
-    # teacher, so Focus reads them unstandardised here.
-    parts.imagine.set_condition_statistics(data.train_lst())
-    parts.to(where.device).train()
+    parts.to(where.device)
+    # Rank 0 builds the step-0 targets and scenes caches first; the others then find them.
+    stats = (config, parts, caches.frames, caches.views, held_out, scene_steps)
+    if where.is_main:
+        _set_statistics(*stats, progress)
+    where.barrier()
+    if not where.is_main:
+        _set_statistics(*stats, False)
+    parts.train()
     held = scored_episodes(data)
 
     def score() -> dict[str, float]:
@@ -368,7 +443,10 @@ def train_joint(
     result = train_loop(
         config=config,
         objective=JointObjective(
-            parts, config.policy.lambda_tv, config.focus.reconstruction_weight
+            parts,
+            config.policy.lambda_tv,
+            config.focus.reconstruction_weight,
+            scene_steps=scene_steps,
         ),
         trained=parts,
         params=[p for p in parts.parameters() if p.requires_grad],
@@ -402,6 +480,7 @@ def train_joint(
             readout=parts.policy.readout,
             head=parts.policy.head,
             norm=parts.policy.normalizer,
+            trained_with=store_trained_with(config, store, scene_steps, "joint"),
         )
         save_config(config, out / "config.yaml")
         report = run_report(run, result, {}, before, after, rate, seconds)

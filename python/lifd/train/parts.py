@@ -27,6 +27,7 @@ from lifd.focus.slots import SceneReadout
 from lifd.imagine.model import Imagine
 from lifd.look.encoder import LookEncoder
 from lifd.look.teacher import Teacher
+from lifd.policy.trained import TrainedWith
 from lifd.train.cache import build_frames, build_targets, module_fingerprint
 from lifd.train.distributed import Dist, init_from_env
 from lifd.train.loop import LoopResult
@@ -291,6 +292,7 @@ def export_model(
     readout: SceneReadout,
     head: PolicyHead,
     norm: Normalizer,
+    trained_with: TrainedWith | None = None,
 ) -> Path:
     """Write the trained parts as one :class:`lifd.model.LifdModel` folder (for evaluation).
 
@@ -303,6 +305,9 @@ def export_model(
         readout: the trained Focus readout.
         head: the trained policy head.
         norm: the action and proprioception statistics of the training episodes.
+        trained_with: what the policy was trained with (J, w, the demos' scene and image
+            sizes; `lifd.train.statistics.store_trained_with`), written into the record so that
+            whatever acts with the model uses it by default; None writes none.
 
     Returns:
         The folder.
@@ -316,4 +321,4 @@ def export_model(
     model.readout.load_state_dict(readout.state_dict(), strict=True)
     model.head.load_state_dict(head.state_dict(), strict=True)
     model.set_normalization(**{k: v.cpu() for k, v in norm.as_dict().items()})
-    return model.save(out)
+    return model.save(out, trained_with=None if trained_with is None else trained_with.to_dict())

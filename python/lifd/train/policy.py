@@ -69,6 +69,7 @@ from lifd.train.parts import (
     scored_episodes,
     setup_run,
 )
+from lifd.train.statistics import set_scene_statistics, store_trained_with
 from lifd.train.windows import Normalizer, TrainData, WindowBatch
 
 __all__ = [
@@ -438,7 +439,7 @@ def train_policy(
 
     data = policy_data()
     parts = fresh_policy(config, data.normalizer()).to(where.device).train()
-    parts.readout.set_scene_statistics(data.train_scenes())
+    set_scene_statistics(parts.readout, data)
     held = scored_episodes(data)
     before = score(data)
     trained: nn.Module = parts
@@ -485,6 +486,7 @@ def train_policy(
             readout=parts.readout,
             head=parts.head,
             norm=parts.normalizer,
+            trained_with=store_trained_with(config, store, scene_steps, "staged"),
         )
         save_config(config, out / "config.yaml")
         extra = {"scene_steps": scene_steps, "film_only": film}
