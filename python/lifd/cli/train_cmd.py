@@ -1,7 +1,9 @@
 """``lifd train``: run one training stage or a whole schedule.
 
-``look`` (geometric adaptation of E) and ``teacher`` (A_phi by self-distillation) train on
-procedural scenes; ``imagine``, ``policy``, ``joint`` and ``staged`` read a demo store
+``look`` (geometric adaptation of E) trains on procedural scenes and, given ``--store`` (one or
+more), on the demo stores' training views (:mod:`lifd.train.geometry_data`), mixed by
+``--procedural-weight``; ``teacher`` (A_phi by self-distillation) on procedural scenes;
+``imagine``, ``policy``, ``joint`` and ``staged`` read a demo store
 (``--store``, see :mod:`lifd.data.schema`). Every stage resumes a run found in ``--out`` unless
 ``--fresh`` is given; the recurrent stages run under ``torchrun`` as DDP (one process per device).
 """
@@ -51,7 +53,20 @@ def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action i
         "after E together",
     )
     parser.add_argument(
-        "--store", metavar="DIR", default=None, help="demo store (imagine, policy, staged, joint)"
+        "--store",
+        metavar="DIR",
+        action="append",
+        default=None,
+        help="demo store (imagine, policy, staged, joint: one); look: repeat it to train on "
+        "several stores' training views",
+    )
+    parser.add_argument(
+        "--procedural-weight",
+        type=float,
+        default=None,
+        metavar="W",
+        help="look: share of procedural scenes in each batch, in [0, 1] (default 0 with "
+        "--store, 1 without)",
     )
     parser.add_argument(
         "--teacher",
@@ -126,7 +141,13 @@ def run(args: argparse.Namespace) -> int:
     if args.look_steps is not None and args.look_steps < 0:
         raise ConfigError(f"--look-steps must be >= 0, got {args.look_steps}")
     out = Path(args.out or f"runs/{args.stage}-{cfg.name}")
+    stores: list[str] = args.store or []
+    if args.stage != "look" and args.procedural_weight is not None:
+        raise ConfigError("--procedural-weight applies to lifd train look only")
     if args.stage in _STORE_STAGES:
+        if len(stores) > 1:
+            raise ConfigError(f"lifd train {args.stage} reads one --store, got {len(stores)}")
+        args.store = stores[0] if stores else None
         return _run_store_stage(args, cfg, out)
     from lifd.train.options import RunOptions  # torch is imported only when training
 
@@ -134,10 +155,23 @@ def run(args: argparse.Namespace) -> int:
     if args.stage == "look":
         from lifd.train.look import train_look
 
+        weight = args.procedural_weight
+        if weight is not None and not 0.0 <= weight <= 1.0:
+            raise ConfigError(f"--procedural-weight must be in [0, 1], got {weight}")
+        if weight is not None and weight < 1.0 and not stores:
+            raise ConfigError(
+                f"--procedural-weight {weight} leaves the rest of each batch to demo stores: "
+                "give them with --store DIR"
+            )
+        for store in stores:
+            if not Path(store).is_dir():
+                raise ConfigError(f"--store {store!r} is not a folder")
         result = train_look(
             cfg,
             out,
             views=args.views,
+            stores=stores,
+            procedural_weight=weight,
             options=RunOptions(
                 steps=args.steps,
                 batch_size=args.batch_size,
@@ -146,6 +180,7 @@ def run(args: argparse.Namespace) -> int:
             ),
         )
         shown, files = _SHOWN, "encoder.safetensors, lora.safetensors"
+        print("stage-1 data: " + ", ".join(_source_label(d) for d in result.sources))
     else:
         from lifd.train.teacher import train_teacher
 
@@ -180,6 +215,11 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(["metric", "before", "after"], rows))
     print(f"wrote {out}/ ({files}, report.json, metrics.jsonl)")
     return 0
+
+
+def _source_label(source: dict[str, Any]) -> str:
+    where = f" {source['path']}" if "path" in source else ""
+    return f"{source['source']}{where} {source['weight']:g}"
 
 
 def check_weights(cfg: Any, path: str | Path, flag: str, what: str) -> None:  # noqa: ANN401

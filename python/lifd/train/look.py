@@ -15,8 +15,9 @@ Output folder: ``metrics.jsonl``, ``ckpt-*/`` (resumable), and at the end ``enco
 from __future__ import annotations
 
 import json
+import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,8 +31,10 @@ from lifd.files import save_tensors_atomic
 from lifd.look.encoder import LookEncoder
 from lifd.look.geometry import pose_encoding_to_extrinsics_intrinsics, rotation_angle_deg
 from lifd.look.losses import encoder_loss
+from lifd.look.provenance import encoder_record
 from lifd.look.synthetic import GeometryBatch, synthetic_scenes
 from lifd.train.checkpoint import restore_training, save_training
+from lifd.train.geometry_data import MixedGeometrySource, StoreGeometrySource
 from lifd.train.options import RunOptions
 from lifd.train.schedule import warmup_cosine
 
@@ -54,6 +57,11 @@ class LookRun:
         after: held-out metrics at the end.
         seconds: wall time of this invocation.
         resumed_from: the step it resumed at, or None.
+        history: one row of losses per step of this invocation.
+        sources: the training data's sources with their weights (the report's
+            ``encoder.adaptation.data``).
+        encoder: the encoder record (:mod:`lifd.look.provenance`): starting weights and
+            adaptation.
     """
 
     out_dir: Path
@@ -63,6 +71,8 @@ class LookRun:
     seconds: float
     resumed_from: int | None = None
     history: list[dict[str, float]] = field(default_factory=list)
+    sources: list[dict[str, Any]] = field(default_factory=list)
+    encoder: dict[str, Any] = field(default_factory=dict)
 
 
 def _metrics(encoder: LookEncoder, batch: GeometryBatch, config: LifdConfig) -> dict[str, float]:
@@ -129,6 +139,8 @@ def train_look(
     data: BatchSource | None = None,
     held_out_data: list[GeometryBatch] | None = None,
     options: RunOptions | None = None,
+    stores: Sequence[str | os.PathLike[str]] = (),
+    procedural_weight: float | None = None,
 ) -> LookRun:
     """Adapt the Look encoder geometrically and write the run folder.
 
@@ -139,8 +151,17 @@ def train_look(
             progress).
         views: frames per scene.
         held_out: held-out batches scored before and after.
-        data: step -> training batch; default procedural scenes (:mod:`lifd.look.synthetic`).
-        held_out_data: held-out batches; default procedural scenes with unseen seeds.
+        data: step -> training batch; default procedural scenes (:mod:`lifd.look.synthetic`)
+            mixed with the views of ``stores`` (:class:`lifd.train.geometry_data.
+            MixedGeometrySource`).
+        held_out_data: held-out batches; default the stores' held-out episodes when stores
+            are given, else procedural scenes with unseen seeds.
+        stores: demo stores whose training views feed stage 1 (ignored when ``data`` is given).
+        procedural_weight: the share of procedural scenes in each batch, in [0, 1]; default 1
+            without stores, 0 with them.
+
+    The report's ``encoder`` entry names the starting weights and the adaptation (steps,
+    trained parameters, data sources with their weights: :mod:`lifd.look.provenance`).
 
     Returns:
         A :class:`LookRun` with before/after metrics.
@@ -161,8 +182,27 @@ def train_look(
     batch_size = config.train.batch_size if batch_size is None else batch_size
     size = config.encoder.image_size
     seed = config.train.seed
+    sources: list[dict[str, Any]] = [{"source": "given by the caller", "weight": 1.0}]
     if data is None:
-        data = synthetic_source(config, batch_size, views)
+        weight = procedural_weight
+        if weight is None:
+            weight = 0.0 if stores else 1.0
+        store_source = None
+        if stores:
+            store_source = StoreGeometrySource(
+                stores, image_size=size, views=views, held_out=0.2, seed=seed
+            )
+        mixed = MixedGeometrySource(
+            store_source,
+            procedural_weight=weight,
+            batch_size=batch_size,
+            views=views,
+            image_size=size,
+            seed=seed,
+        )
+        data, sources = mixed, mixed.describe()
+        if held_out_data is None and store_source is not None:
+            held_out_data = store_source.held_out(held_out, batch_size)
     if held_out_data is None:
         held_out_data = [
             synthetic_scenes(batch_size, views, size, seed=_HELD_OUT_SEED + i)
@@ -232,6 +272,15 @@ def train_look(
             encoder.lora.adapter_state(), out / "lora.safetensors", encoder.lora.metadata()
         )
     save_config(config, out / "config.yaml")
+    record = encoder_record(
+        config.encoder.weights,
+        {
+            "stage": "look",
+            "steps": steps,
+            "trains": "lora + heads" if encoder.lora is not None else "backbone + heads",
+            "data": sources,
+        },
+    )
     run = LookRun(
         out_dir=out,
         steps=steps,
@@ -240,6 +289,8 @@ def train_look(
         seconds=time.perf_counter() - started,
         resumed_from=resumed_from,
         history=history,
+        sources=sources,
+        encoder=record,
     )
     report: dict[str, Any] = {
         "steps": steps,
@@ -248,6 +299,7 @@ def train_look(
         "before": before,
         "after": after,
         "seconds": run.seconds,
+        "encoder": record,
     }
     (out / "report.json").write_text(json.dumps(report, indent=1))
     return run
