@@ -422,6 +422,7 @@ def phase_look(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
     return {
         "before": {k: run.before.get(k) for k in keys},
         "after": {k: run.after.get(k) for k in keys},
+        "encoder": run.encoder,
     }
 
 
@@ -507,14 +508,17 @@ def phase_model(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
     """Assemble the stages' weights into one model folder ``out/model``."""
     from safetensors.torch import load_file
 
+    from lifd.look.provenance import stage1_record
     from lifd.model import LifdModel
     from lifd.train.parts import load_module
+    from lifd.train.statistics import store_trained_with
 
     cfg = _with_gripper_levels(s, cfg)
     levels = cfg.policy.gripper_levels
     root = s.out / "train"
     model = LifdModel(cfg)
     load_module(model.encoder, root / "look" / "encoder.safetensors", "encoder")
+    model.encoder_origin = stage1_record(root / "look" / "encoder.safetensors")
     load_module(model.teacher, root / "teacher" / "teacher.safetensors", "teacher")
     load_module(model.imagine, root / "imagine" / "imagine.safetensors", "Imagine")
     parts = load_file(root / "policy" / "policy.safetensors")
@@ -528,7 +532,8 @@ def phase_model(s: DemoSettings, cfg: LifdConfig) -> dict[str, Any]:
         proprio_mean=parts["proprio_mean"],
         proprio_std=parts["proprio_std"],
     )
-    path = model.save(s.out / "model")
+    trained = store_trained_with(cfg, s.out / "train-demos", s.scale.scene_steps, "staged")
+    path = model.save(s.out / "model", trained_with=trained.to_dict())
     return {
         "path": str(path),
         "parameters": sum(p.numel() for p in model.parameters()),
@@ -687,6 +692,28 @@ def phase_report(s: DemoSettings, phases: _Phases, wall: float) -> dict[str, Any
     return {**verdict, "table": table}
 
 
+def _encoder_note(record: Mapping[str, Any] | None) -> str:
+    """One sentence: the encoder's starting weights and its stage-1 adaptation."""
+    if not record:
+        return "Encoder: starting weights not recorded (a run of an older lifd)."
+    start = record.get("start") or {}
+    if start.get("kind") == "random init":
+        begin = "random init (no geometry-pretrained weights)"
+    elif start.get("kind") == "file":
+        begin = f"`{start.get('path')}` (sha256 {str(start.get('sha256'))[:12]})"
+    else:
+        begin = str(start)
+    how = record.get("adaptation") or {}
+    data = ", ".join(
+        f"{d.get('source')}{' ' + str(d['path']) if 'path' in d else ''} (weight {d.get('weight')})"
+        for d in how.get("data", [])
+    )
+    return (
+        f"Encoder: starts from {begin}; stage 1 adapted its {how.get('trains', '?')} for "
+        f"{how.get('steps', '?')} steps on {data or 'unrecorded data'}."
+    )
+
+
 _SCENE_NOTE = {"plain": ": fixed lighting, no distractors"}
 
 
@@ -749,6 +776,8 @@ def _markdown(
                 ],
             ],
         ),
+        "",
+        _encoder_note(res["look"].get("encoder")),
         "",
         "## Wall time [s]",
         "",

@@ -59,6 +59,7 @@ from lifd.files import save_tensors_atomic, write_text_atomic
 from lifd.focus.slots import FocusOutput, SceneReadout, make_readout
 from lifd.imagine.model import Imagine
 from lifd.look.encoder import LookEncoder
+from lifd.look.provenance import encoder_record, stage1_record
 from lifd.look.teacher import Teacher
 
 __all__ = [
@@ -107,6 +108,8 @@ class LifdModel(nn.Module):
         proprio_std: (P,) buffer, its standard deviation (1 until set).
         trained_with: what the policy was trained with, from the record (None: not recorded;
             `lifd.policy.trained`).
+        encoder_origin: E's encoder record (`lifd.look.provenance`): its starting weights and
+            how stage 1 adapted them; set by :meth:`load_encoder`, saved under ``encoder``.
     """
 
     action_mean: Tensor
@@ -133,6 +136,8 @@ class LifdModel(nn.Module):
         self.register_buffer("proprio_mean", torch.zeros(p))
         self.register_buffer("proprio_std", torch.ones(p))
         self.trained_with: dict[str, Any] | None = None
+        # Where E's weights came from (lifd.look.provenance); recorded under ``encoder``.
+        self.encoder_origin: dict[str, Any] = encoder_record("")
 
     # ------------------------------------------------------------------------------------------
     # Forward paths
@@ -358,6 +363,7 @@ class LifdModel(nn.Module):
         _check_state(own, {k: v for k, v in state.items() if k in own}, str(path))
         self.encoder.load_state_dict({k: state[k] for k in own}, strict=True)
         self.encoder.freeze()
+        self.encoder_origin = stage1_record(path)
 
     # ------------------------------------------------------------------------------------------
     # Checkpoints
@@ -464,6 +470,9 @@ class LifdModel(nn.Module):
         model.load_state_dict(state, strict=True)
         trained = record.get("trained_with")
         model.trained_with = dict(trained) if isinstance(trained, dict) else None
+        origin = record.get("encoder")
+        unknown = {"start": "unknown", "adaptation": "unknown"}
+        model.encoder_origin = dict(origin) if isinstance(origin, dict) else unknown
         return model.to(map_location).eval()
 
     def _record(self) -> dict[str, Any]:
@@ -480,6 +489,7 @@ class LifdModel(nn.Module):
             "num_tokens": cfg.num_tokens,
             "num_scene_tokens": cfg.teacher.num_queries,
             "ablation": to_dict(cfg.ablation),
+            "encoder": self.encoder_origin,
         }
 
 

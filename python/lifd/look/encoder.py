@@ -16,12 +16,14 @@ from __future__ import annotations
 
 import os
 from collections.abc import Collection, Iterator
+from typing import Any
 
 from torch import Tensor, nn
 
 from lifd.config import EncoderConfig
 from lifd.errors import ShapeError
 from lifd.layers.lora import LoRA, LoRAConfig
+from lifd.look.provenance import encoder_record
 from lifd.look.vggt import HEADS, GeometryOutput, GeoVGGT, check_images
 from lifd.look.weights import load_vggt_weights
 
@@ -48,6 +50,8 @@ class LookEncoder(nn.Module):
         self.vggt = GeoVGGT(config, heads)
         self.lst_proj = nn.Linear(2 * config.embed_dim, config.lst_dim)
         self.lora: LoRA | None = None
+        # Where the weights came from (lifd.look.provenance): random init until loaded.
+        self.origin: dict[str, Any] = encoder_record("")
         if config.lora_rank > 0:
             self.lora = LoRA(
                 self.vggt,
@@ -67,6 +71,7 @@ class LookEncoder(nn.Module):
             CheckpointError: the file does not fit (keys listed).
         """
         load_vggt_weights(self.vggt, path)
+        self.origin = encoder_record(os.fspath(path))
 
     def forward(self, images: Tensor, query_points: Tensor | None = None) -> GeometryOutput:
         """Multi-frame geometry, as VGGT: see :meth:`GeoVGGT.forward`.

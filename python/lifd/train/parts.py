@@ -26,6 +26,7 @@ from lifd.errors import CheckpointError
 from lifd.focus.slots import SceneReadout
 from lifd.imagine.model import Imagine
 from lifd.look.encoder import LookEncoder
+from lifd.look.provenance import stage1_record
 from lifd.look.teacher import Teacher
 from lifd.policy.trained import TrainedWith
 from lifd.train.cache import build_frames, build_targets, module_fingerprint
@@ -80,6 +81,7 @@ def frozen_encoder(config: LifdConfig, path: str | os.PathLike[str] | None) -> L
     encoder = LookEncoder(config.encoder, heads=())
     if path is not None:
         load_module(encoder, path, "encoder")
+        encoder.origin = stage1_record(path)
     elif config.encoder.weights:
         encoder.load_backbone(config.encoder.weights)
     encoder.freeze()
@@ -316,6 +318,7 @@ def export_model(
 
     model = LifdModel(config)
     model.encoder.load_state_dict(encoder.state_dict(), strict=True)
+    model.encoder_origin = encoder.origin
     model.teacher.load_state_dict(teacher.state_dict(), strict=True)
     model.imagine.load_state_dict(imagine.state_dict(), strict=True)
     model.readout.load_state_dict(readout.state_dict(), strict=True)
