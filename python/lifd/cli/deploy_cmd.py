@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 from typing import Any
 
 from lifd.errors import ConfigError
@@ -141,7 +142,14 @@ def run(args: argparse.Namespace) -> int:
     """
     from lifd.deploy.runner import deploy
 
-    result = deploy(config_from_args(args))
+    config = config_from_args(args)
+    if Path(args.policy).is_dir():
+        from lifd.deploy.policies import check_checkpoint, checkpoint_settings
+
+        check_checkpoint(args.policy, args.preset)
+        line = checkpoint_settings(args.policy, steps=args.steps, device=args.device)
+        print(f"policy {args.policy}: {line}")
+    result = deploy(config)
     print(json.dumps(result.summary, indent=1))
     if result.error is not None:
         print(

@@ -55,6 +55,19 @@ def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action i
     parser.add_argument("--levels", default="0,10,20,30,40,50,60", help="occlusion levels in %%")
     parser.add_argument("--zero-steps", default="10,20,40", help="memory: steps to zero at")
     parser.add_argument("--control", default=None, help="ablation: the control's label (first)")
+    parser.add_argument(
+        "--no-cfg-w0",
+        action="store_true",
+        help="ablation: add the control's own weights acting with w = 0, the paper's 'without "
+        "CFG' (labelled 'no-cfg (w=0)')",
+    )
+    parser.add_argument(
+        "--no-cfg-retrained",
+        metavar="DIR",
+        default=None,
+        help="ablation: add a model trained under ablation.no_cfg (labelled 'no-cfg "
+        "(retrained)'), our second reading",
+    )
     parser.add_argument("--j", default="50,35,20", help="latency: RF steps J")
     parser.add_argument("--repeats", type=int, default=20, help="latency: timed calls per J")
     parser.add_argument("--store", default=None, help="probe: the UR5e demo store to probe on")
@@ -133,6 +146,19 @@ def _run(args: argparse.Namespace) -> int:
         control = args.control or next(iter(methods))
         if control not in methods:
             raise ConfigError(f"--control {control!r} is not one of {list(methods)}")
+        if kind == "ablation":
+            variants: dict[str, Any] = dict(
+                dg.ablation_variants(
+                    methods,
+                    control,
+                    no_cfg_w0=args.no_cfg_w0,
+                    no_cfg_retrained=args.no_cfg_retrained,
+                    device=args.device,
+                )
+            )
+            methods = variants
+        elif args.no_cfg_w0 or args.no_cfg_retrained is not None:
+            raise ConfigError("--no-cfg-w0 and --no-cfg-retrained belong to the ablation kind")
         if args.teacher is None and methods[control].is_checkpoint:
             args.teacher = methods[control].name  # one frozen teacher for every variant
         has_teacher = args.teacher is not None
@@ -142,6 +168,18 @@ def _run(args: argparse.Namespace) -> int:
     print(diag.markdown())
     print("wrote " + ", ".join(str(p) for p in diag.paths))
     return 0
+
+
+def _trained_steps(model: str) -> int:
+    """The J a model folder's policy was trained with (4, the default, for older folders)."""
+    from lifd.policy.trained import read_trained_with
+
+    trained = read_trained_with(model)
+    if trained is None:
+        print(f"{model} records no training J: the probe samples with J = 4")
+        return 4
+    print(f"the probe samples with J = {trained.scene_steps} (as trained)")
+    return trained.scene_steps
 
 
 def _probe(args: argparse.Namespace) -> int:
@@ -160,7 +198,7 @@ def _probe(args: argparse.Namespace) -> int:
         args.out,
         steps=_ints(args.probe_steps, "--probe-steps"),
         folds=args.folds,
-        scene_steps=args.steps if args.steps is not None else 4,
+        scene_steps=args.steps if args.steps is not None else _trained_steps(models[0].name),
     )
     print(diag.markdown())
     print("wrote " + ", ".join(str(p) for p in diag.paths))

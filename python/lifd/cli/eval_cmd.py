@@ -70,20 +70,36 @@ def add_run_arguments(
     parser.add_argument(
         "--resolution",
         default=None,
-        help="policy image N or WxH (default: the checkpoint's encoder input, else 112)",
+        help="policy image N or WxH (default: the checkpoint's training demos' size, else its "
+        "encoder input, else 112)",
     )
     parser.add_argument(
-        "--view-resolution", default=None, help="teacher view size (default: --resolution)"
+        "--view-resolution",
+        default=None,
+        help="teacher view size (default: the checkpoint's training views' size, else "
+        "--resolution)",
     )
     parser.add_argument("--max-steps", type=int, default=None, help="episode step limit")
     parser.add_argument(
         "--scene",
-        default="full",
-        help="nuisance variation: 'full' (default) or, UR5e only, 'plain' (fixed lighting, no "
-        "distractors); use what the policy was trained on",
+        default=None,
+        help="nuisance variation: 'full' or, UR5e only, 'plain' (fixed lighting, no "
+        "distractors); default: the scene the checkpoint's demos were recorded in, else 'full'",
     )
     parser.add_argument("--teacher", default=None, help="checkpoint whose teacher gives S*_t")
-    parser.add_argument("--steps", type=int, default=None, help="J, RF steps of checkpoints")
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="J, RF steps of checkpoints (default: the J each was trained with)",
+    )
+    parser.add_argument(
+        "--cfg-weight",
+        type=float,
+        default=None,
+        help="w, CFG weight of checkpoints (default: the w each was trained with; 0 acts "
+        "without guidance on the same weights, the paper's 'without CFG')",
+    )
     parser.add_argument("--device", default="cpu", help="torch device of checkpoints (cpu)")
     parser.add_argument("--videos", type=int, default=1, help="videos per task (seed 0; 1)")
     parser.add_argument("--no-record", action="store_true", help="no episode store")
@@ -109,7 +125,8 @@ def parse_methods(args: argparse.Namespace, *, baselines: bool = True) -> dict[s
         raise ConfigError("--policy names no policy")
     for item in items:
         label, _, target = item.partition("=") if "=" in item else ("", "", item)
-        spec = PolicySpec(target, steps=args.steps, device=args.device)
+        weight = getattr(args, "cfg_weight", None)
+        spec = PolicySpec(target, steps=args.steps, device=args.device, cfg_weight=weight)
         spec.check()
         name = label or spec.label
         if name in methods:
@@ -145,6 +162,7 @@ def run_settings(
     from lifd.eval.latency import describe_device
     from lifd.eval.runner import RecordOptions
     from lifd.policy.checkpoint import CheckpointTeacher, checkpoint_image_size
+    from lifd.policy.trained import read_trained_with
 
     for name in ("seeds", "rollouts", "workers"):
         if getattr(args, name) < 1:
@@ -152,14 +170,27 @@ def run_settings(
     if args.videos < 0:
         raise ConfigError(f"--videos must be >= 0, got {args.videos}")
     ckpts = _checkpoints(methods)
+    trained = read_trained_with(ckpts[0]) if ckpts else None
+    chosen: dict[str, str] = {}
     if args.resolution is not None:
         resolution = parse_resolution(args.resolution)
+        chosen["resolution"] = "given"
+    elif trained is not None and trained.resolution is not None:
+        resolution = trained.resolution
+        chosen["resolution"] = "as trained"
     elif ckpts:
         side = checkpoint_image_size(ckpts[0])
         resolution = (side, side)
+        chosen["resolution"] = "the encoder's input: the model folder records no demo size"
     else:
         resolution = (112, 112)
-    views = parse_resolution(args.view_resolution) if args.view_resolution else resolution
+    if args.view_resolution:
+        views = parse_resolution(args.view_resolution)
+    elif args.resolution is None and trained is not None and trained.view_resolution is not None:
+        views = trained.view_resolution
+    else:
+        views = resolution
+    scene = _scene(args, ckpts, trained, chosen)
     teacher_path = args.teacher or (ckpts[0] if ckpts else None)
     teacher = None
     if need_teacher:
@@ -174,7 +205,7 @@ def run_settings(
         view_resolution=views,
         max_steps=args.max_steps if args.max_steps is not None else max_steps,
         stop_on_success=stop_on_success,
-        scene=args.scene,
+        scene=scene,
     )
     out = Path(args.out)
     record = RecordOptions(
@@ -184,10 +215,13 @@ def run_settings(
         suite=args.suite,
     )
     _prepare_out(out, record, args.overwrite)
+    if ckpts and not args.quiet:
+        _print_settings(methods, resolution, scene, chosen)
     context = {
         "suite": args.suite,
         "scale": f"{args.seeds} seeds x {args.rollouts} rollouts per task ({SCALE_NOTE})",
         "resolution": f"{resolution[0]}x{resolution[1]}",
+        "scene": scene,
         "device": describe_device(args.device) if ckpts else "cpu (no neural policy)",
         "teacher": str(teacher_path) if teacher is not None else None,
     }
@@ -201,6 +235,48 @@ def run_settings(
         record=record,
         progress=not args.quiet,
         context=context,
+    )
+
+
+def _scene(
+    args: argparse.Namespace,
+    ckpts: list[str],
+    trained: Any,  # noqa: ANN401 - lifd.policy.trained.TrainedWith | None, imported lazily
+    chosen: dict[str, str],
+) -> str:
+    """``--scene``, else the first checkpoint's training scene (same suite), else ``full``."""
+    from lifd.policy.trained import read_trained_with
+
+    if args.scene is not None:
+        chosen["scene"] = "given"
+        return str(args.scene)
+    if trained is not None and trained.scene is not None and trained.suite in (None, args.suite):
+        others = {read_trained_with(c) for c in ckpts[1:]}
+        scenes = {t.scene for t in others if t is not None and t.scene is not None}
+        if scenes - {trained.scene}:
+            print(
+                f"the checkpoints were trained on different scenes ({trained.scene}, "
+                f"{', '.join(sorted(str(s) for s in scenes - {trained.scene}))}); evaluating on "
+                f"{trained.scene}, the first's (--scene to choose)"
+            )
+        chosen["scene"] = "as trained"
+        return str(trained.scene)
+    if ckpts:
+        chosen["scene"] = "the default: the model folder records no training scene"
+    return "full"
+
+
+def _print_settings(
+    methods: dict[str, Any], resolution: tuple[int, int], scene: str, chosen: dict[str, str]
+) -> None:
+    """Say what each checkpoint acts with and where the environment's settings come from."""
+    for label, spec in methods.items():
+        if spec.is_checkpoint:
+            print(f"policy {label}: {spec.settings()}")
+    size = f"{resolution[0]}x{resolution[1]}"
+    print(
+        f"scene {scene} ({chosen.get('scene', 'given')}), images {size} "
+        f"({chosen.get('resolution', 'given')})"
     )
 
 

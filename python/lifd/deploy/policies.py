@@ -31,7 +31,7 @@ from lifd.errors import CheckpointError, ConfigError
 from lifd.policy.baselines import HoldPolicy, RandomPolicy
 from lifd.policy.protocol import Policy
 
-__all__ = ["SIM_ONLY", "MirrorExpert", "build_policy", "check_checkpoint"]
+__all__ = ["SIM_ONLY", "MirrorExpert", "build_policy", "check_checkpoint", "checkpoint_settings"]
 
 Action = npt.NDArray[np.float32]
 UR5E_ACTION_DIM = 7
@@ -172,7 +172,8 @@ def build_policy(
         simulated: the image source is the simulator (``sim://``).
         task: the simulator's family (the expert's).
         rate: the policy rate [Hz].
-        steps: J for checkpoints (None: the config's).
+        steps: J for checkpoints (None: the J the checkpoint was trained with, or the config's
+            for a folder that records none; the J and w used are printed).
         device: torch device for checkpoints.
         preset: the preset a checkpoint must hold (None: any).
 
@@ -202,3 +203,10 @@ def build_policy(
 
     size = checkpoint_image_size(name)
     return load_policy(name, steps=steps, device=device), size
+
+
+def checkpoint_settings(name: str, *, steps: int | None = None, device: str = "cpu") -> str:
+    """The line ``lifd deploy`` prints: the J and w a checkpoint acts with, and from where."""
+    from lifd.policy.checkpoint import load_policy
+
+    return load_policy(name, steps=steps, device=device).settings()

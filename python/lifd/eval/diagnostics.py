@@ -22,7 +22,13 @@ from typing import Any
 
 from lifd.errors import ConfigError
 from lifd.eval.plots import bar_plot, curve_plot
-from lifd.eval.policies import PolicyFactory, may_have
+from lifd.eval.policies import (
+    NO_CFG_RETRAINED,
+    NO_CFG_W0,
+    PolicyFactory,
+    PolicySpec,
+    may_have,
+)
 from lifd.eval.report import markdown_table, summarize
 from lifd.eval.rollout import Perturbation, RolloutResult, TeacherFn
 from lifd.eval.runner import EnvFactory, RecordOptions, evaluate
@@ -32,6 +38,7 @@ __all__ = [
     "ZEROING_STEPS",
     "Diagnostic",
     "RunSettings",
+    "ablation_variants",
     "compare_methods",
     "memory_zeroing",
     "occlusion_sweep",
@@ -332,6 +339,45 @@ def memory_zeroing(
         )
     )
     return write_diagnostic(diag, out_dir)
+
+
+def ablation_variants(
+    methods: Mapping[str, PolicyFactory],
+    control: str,
+    *,
+    no_cfg_w0: bool = False,
+    no_cfg_retrained: str | None = None,
+    device: str = "cpu",
+) -> dict[str, PolicyFactory]:
+    """``methods`` with the two named "without CFG" variants added after them.
+
+    Args:
+        methods: ``{label: factory}``, the control among them.
+        control: the full model's label (a checkpoint :class:`PolicySpec`).
+        no_cfg_w0: add :data:`~lifd.eval.policies.NO_CFG_W0`, the control's own weights
+            acting with w = 0 (the paper's reading: "preserves the full model").
+        no_cfg_retrained: a model folder trained under ``ablation.no_cfg``, added as
+            :data:`~lifd.eval.policies.NO_CFG_RETRAINED` (our second reading).
+        device: torch device of the retrained model.
+
+    Raises:
+        ConfigError: ``no_cfg_w0`` with a control that is not a checkpoint, or a label taken.
+    """
+    out = dict(methods)
+    if no_cfg_w0:
+        spec = methods.get(control)
+        if not isinstance(spec, PolicySpec) or not spec.is_checkpoint:
+            raise ConfigError(f"the w = 0 variant needs a checkpoint control, not {control!r}")
+        if NO_CFG_W0 in out:
+            raise ConfigError(f"the label {NO_CFG_W0!r} is taken")
+        out[NO_CFG_W0] = spec.without_cfg()
+    if no_cfg_retrained is not None:
+        if NO_CFG_RETRAINED in out:
+            raise ConfigError(f"the label {NO_CFG_RETRAINED!r} is taken")
+        retrained = PolicySpec(no_cfg_retrained, device=device)
+        retrained.check()
+        out[NO_CFG_RETRAINED] = retrained
+    return out
 
 
 def compare_methods(

@@ -8,7 +8,7 @@ Policies follow `lifd.policy.protocol.Policy`. They are built per environment by
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from lifd.errors import ConfigError
@@ -16,7 +16,15 @@ from lifd.eval.envs import EvalEnv
 from lifd.policy.baselines import ExpertPolicy, HoldPolicy, RandomPolicy
 from lifd.policy.protocol import Policy
 
-__all__ = ["BASELINES", "PolicyFactory", "PolicySpec", "may_have"]
+__all__ = ["BASELINES", "NO_CFG_RETRAINED", "NO_CFG_W0", "PolicyFactory", "PolicySpec", "may_have"]
+
+NO_CFG_W0 = "no-cfg (w=0)"
+"""The paper's reading of "without CFG" (it "preserves the full model"): the full model's own
+weights acting with w = 0, the conditional field alone (`PolicySpec.without_cfg`)."""
+
+NO_CFG_RETRAINED = "no-cfg (retrained)"
+"""Our second reading: a model trained under ``ablation.no_cfg`` (condition dropout kept, w = 0
+at inference), a variant of its own with its own weights."""
 
 PolicyFactory = Callable[[EvalEnv], Policy]
 """Builds the policy for one environment (picklable when rollouts run in worker processes)."""
@@ -35,13 +43,17 @@ class PolicySpec:
 
     Attributes:
         name: ``expert``, ``hold``, ``random`` or a checkpoint folder's path.
-        steps: J, RF integration steps (checkpoints only; None: the policy's default).
+        steps: J, RF integration steps (checkpoints only; None: the policy's default, the J
+            it was trained with).
         device: torch device for checkpoints (``cpu``, ``cuda``).
+        cfg_weight: w (checkpoints only; None: the policy's default, the w it was trained
+            with; 0: without guidance on the same weights, :data:`NO_CFG_W0`).
     """
 
     name: str
     steps: int | None = None
     device: str = "cpu"
+    cfg_weight: float | None = None
 
     @property
     def is_checkpoint(self) -> bool:
@@ -67,7 +79,30 @@ class PolicySpec:
             return BASELINES[self.name](env)
         from lifd.policy.checkpoint import load_policy
 
-        return load_policy(self.name, steps=self.steps, device=self.device)
+        return load_policy(
+            self.name, steps=self.steps, cfg_weight=self.cfg_weight, device=self.device
+        )
+
+    def settings(self) -> str:
+        """What a checkpoint acts with (J, w and where each comes from); "" for a baseline."""
+        if not self.is_checkpoint:
+            return ""
+        from lifd.policy.checkpoint import load_policy
+
+        policy = load_policy(
+            self.name, steps=self.steps, cfg_weight=self.cfg_weight, device=self.device
+        )
+        return policy.settings()
+
+    def without_cfg(self) -> PolicySpec:
+        """The same checkpoint acting with w = 0: the paper's "without CFG" (:data:`NO_CFG_W0`).
+
+        Raises:
+            ConfigError: a baseline (it has no guidance to remove).
+        """
+        if not self.is_checkpoint:
+            raise ConfigError(f"{self.name!r} is a baseline: it has no guidance to remove")
+        return replace(self, cfg_weight=0.0)
 
 
 def may_have(factory: PolicyFactory, attribute: str) -> bool:

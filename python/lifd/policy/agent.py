@@ -50,6 +50,7 @@ from lifd.do.language import LanguageEncoder
 from lifd.errors import InvalidDtypeError, InvalidInputError, NonFiniteError, ShapeError
 from lifd.look.images import images_to_tensor
 from lifd.model import LifdModel
+from lifd.policy.trained import TrainedWith
 
 __all__ = ["LifdPolicy", "PolicyDiagnostics", "Sampler"]
 
@@ -84,8 +85,11 @@ class LifdPolicy:
             encoder up to float rounding, at the base model's cost). Build policies from a
             loaded model: it can no longer be saved (the folder on disk is untouched).
         instruction: the task sentence, used when an observation carries none.
-        steps: J Euler steps; None for ``imagine.euler_steps``. Settable later.
-        cfg_weight: guidance weight w; None for the config's (0 under ``no_cfg``). Settable.
+        steps: J Euler steps; None for the J the policy was trained with (the model folder's
+            ``trained_with``, `lifd.policy.trained`), or ``imagine.euler_steps`` for a model
+            that records none. Settable later.
+        cfg_weight: guidance weight w; None for the w the policy was trained with, or the
+            config's (0 under ``no_cfg``) for a model that records none. Settable.
         device: where the model runs.
         language: the instruction encoder; None uses the configured one (all-MiniLM-L6-v2,
             offline), built on the first instruction and shared by every policy of the process.
@@ -117,6 +121,12 @@ class LifdPolicy:
         self.config = model.config
         self.coding = ActionCoding(model.config.policy)
         self.sampler: Sampler = sampler
+        self.trained_with: TrainedWith | None = None
+        if model.trained_with is not None:
+            try:
+                self.trained_with = TrainedWith.from_dict(model.trained_with)
+            except (KeyError, TypeError, ValueError):
+                self.trained_with = None
         self._steps = self._check_steps(steps)
         self._cfg_weight = self._check_cfg_weight(cfg_weight)
         self._language = language
@@ -137,7 +147,11 @@ class LifdPolicy:
 
     @property
     def steps(self) -> int:
-        """J, the Euler steps per action (set an int >= 1, or None for the config's)."""
+        """J, the Euler steps per action (set an int >= 1, or None for the default).
+
+        The default is the training J (``trained_with.scene_steps``), or the config's
+        ``imagine.euler_steps`` for a model that records none.
+        """
         return self._steps
 
     @steps.setter
@@ -146,15 +160,39 @@ class LifdPolicy:
 
     @property
     def cfg_weight(self) -> float:
-        """w, the guidance weight (a float >= 0, or None for the config's).
+        """w, the guidance weight (a float >= 0, or None for the default).
 
-        0 runs the conditional field alone, with no unconditional pass.
+        The default is the training w (``trained_with.cfg_weight``), or the config's for a model
+        that records none. 0 runs the conditional field alone, with no unconditional pass.
         """
         return self._cfg_weight
 
     @cfg_weight.setter
     def cfg_weight(self, value: float | None) -> None:
         self._cfg_weight = self._check_cfg_weight(value)
+
+    def settings(self) -> str:
+        """One line saying which J and w the policy acts with, and where each comes from."""
+        trained = self.trained_with
+
+        def origin(value: float, default: float | None, config: float) -> str:
+            if default is not None and value == default:
+                return "as trained"
+            if default is None and value == config:
+                return "the config's: the model folder records no training settings"
+            return "given"
+
+        j_from = origin(
+            self._steps,
+            None if trained is None else trained.scene_steps,
+            self.config.imagine.euler_steps,
+        )
+        w_from = origin(
+            self._cfg_weight,
+            None if trained is None else trained.cfg_weight,
+            self.config.guidance_weight,
+        )
+        return f"J = {self._steps} ({j_from}), w = {self._cfg_weight:g} ({w_from})"
 
     @property
     def ensemble_decay(self) -> float:
@@ -347,6 +385,8 @@ class LifdPolicy:
 
     def _check_steps(self, steps: object) -> int:
         if steps is None:
+            if self.trained_with is not None:
+                return self.trained_with.scene_steps
             return self.config.imagine.euler_steps
         if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or int(steps) < 1:
             raise InvalidInputError(f"steps must be an int >= 1, got {steps!r}")
@@ -354,6 +394,10 @@ class LifdPolicy:
 
     def _check_cfg_weight(self, weight: object) -> float:
         if weight is None:
+            if self.trained_with is not None and not (
+                self.config.ablation.no_cfg and self.trained_with.cfg_weight != 0.0
+            ):
+                return self.trained_with.cfg_weight
             return self.config.guidance_weight
         if isinstance(weight, bool) or not isinstance(weight, (int, float, np.floating)):
             raise InvalidInputError(f"cfg_weight must be a number >= 0, got {weight!r}")

@@ -74,6 +74,7 @@ def load_policy(
     path: str | os.PathLike[str],
     *,
     steps: int | None = None,
+    cfg_weight: float | None = None,
     device: str = "cpu",
     language: LanguageEncoder | None = None,
 ) -> LifdPolicy:
@@ -81,7 +82,9 @@ def load_policy(
 
     Args:
         path: the model folder.
-        steps: J (None: the config's).
+        steps: J (None: the J it was trained with, or the config's for an older folder).
+        cfg_weight: w (None: the w it was trained with, or the config's for an older folder;
+            0 acts without guidance, the paper's "without CFG" on the full model's weights).
         device: the torch device.
         language: the instruction encoder (None: the configured one, built on first use).
 
@@ -92,7 +95,9 @@ def load_policy(
     from lifd.policy.agent import LifdPolicy
 
     model = load_model(path, device)
-    return LifdPolicy(model, steps=steps, device=device, seed=0, language=language)
+    return LifdPolicy(
+        model, steps=steps, cfg_weight=cfg_weight, device=device, seed=0, language=language
+    )
 
 
 @dataclass(frozen=True)
