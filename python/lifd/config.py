@@ -250,8 +250,14 @@ class EncoderConfig(ConfigSection):
 
     SECTION: ClassVar[str] = "encoder"
 
-    # Side of the square RGB input in pixels (design: 224 for base; VGGT-1B trains at 518).
+    # Side of the square RGB input in pixels (paper: one 224x224 RGB per step; design: 224).
+    # Any multiple of patch_size works for a VGGT backbone: N = (image_size / 14)^2 tokens.
     image_size: int = 224
+    # Side in pixels of the training resolution the patch embedding's positional table is
+    # sized for; 0 means image_size. VGGT-1B's checkpoint was trained at 518 (a 37 x 37
+    # table): its presets keep 518 here so the official weights load, and inputs of another
+    # size interpolate the table (bicubic, as DINOv2 and VGGT do).
+    pos_embed_size: int = 0
     patch_size: int = 14
     # Backbone width C (VGGT-1B: 1024). The DPT and camera heads read 2C channels: VGGT
     # concatenates the frame-block and global-block outputs of each layer.
@@ -329,7 +335,12 @@ class EncoderConfig(ConfigSection):
             "lambda_conf",
             "huber_delta",
         )
-        self._non_negative("num_register_tokens", "lora_rank", "lambda_track")
+        self._non_negative("num_register_tokens", "lora_rank", "lambda_track", "pos_embed_size")
+        self._require(
+            self.pos_embed_size % self.patch_size == 0,
+            "pos_embed_size",
+            f"must be 0 or divisible by encoder.patch_size ({self.patch_size})",
+        )
         self._require(
             self.image_size % self.patch_size == 0,
             "image_size",
@@ -803,11 +814,15 @@ def _base() -> LifdConfig:
 
 def _paper() -> LifdConfig:
     # VGGT-1B backbone (facebook/VGGT-1B): C = 1024, 24 frame/global pairs, 16 heads, patch 14,
-    # 518 px, 4 registers, ViT-L/14 patch embedding with 24 blocks, and its heads' sizes.
+    # 4 registers, ViT-L/14 patch embedding with 24 blocks, and its heads' sizes. Input at the
+    # paper's resolution, one 224x224 RGB per step (N = 16 x 16 = 256 tokens); 518 px stays
+    # only as the positional table's size, the official checkpoint's training resolution (its
+    # reference outputs in tests/artifacts/vggt are at that size too).
     return LifdConfig(
         name="paper",
         encoder=EncoderConfig(
-            image_size=518,
+            image_size=224,
+            pos_embed_size=518,
             patch_size=14,
             embed_dim=1024,
             depth=24,

@@ -135,12 +135,15 @@ def test_paper_preset_is_vggt_1b_backbone_on_base() -> None:
     paper, base = preset("paper"), preset("base")
     enc = paper.encoder
     assert (enc.embed_dim, enc.depth, enc.num_heads) == (1024, 24, 16)
-    assert (enc.patch_size, enc.image_size, enc.num_register_tokens) == (14, 518, 4)
+    # The paper's 224 px input; 518 px only sizes the positional table (VGGT-1B's training
+    # resolution, so its checkpoint loads).
+    assert (enc.patch_size, enc.image_size, enc.num_register_tokens) == (14, 224, 4)
+    assert enc.pos_embed_size == 518
     assert enc.patch_embed_depth == 24
     assert enc.camera_trunk_depth == 4
     assert enc.dpt_layers == (4, 11, 17, 23)
     assert enc.dpt_out_channels == (256, 512, 1024, 1024)
-    assert paper.num_tokens == 37 * 37
+    assert paper.num_tokens == 16 * 16
     assert paper.d == base.d == 256
     # Everything but the encoder is base.
     for section in ("teacher", "imagine", "focus", "policy", "ablation", "sci", "train"):

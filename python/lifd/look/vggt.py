@@ -180,7 +180,7 @@ class GeoVGGT(nn.Module):
         self.config = config
         dim_in = 2 * config.embed_dim
         self.aggregator = Aggregator(
-            img_size=config.image_size,
+            img_size=config.pos_embed_size or config.image_size,
             patch_size=config.patch_size,
             dim=config.embed_dim,
             depth=config.depth,

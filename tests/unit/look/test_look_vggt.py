@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -175,3 +176,17 @@ def test_bad_images_raise_clear_errors(tiny, images, error, match):
 def test_bad_query_points_raise_clear_errors(tiny, queries, error, match):
     with pytest.raises(error, match=match):
         tiny(torch.rand(1, 2, 3, 28, 28), queries)
+
+
+def test_a_positional_table_of_the_training_size_serves_another_input_size():
+    # The paper preset feeds 224 px to VGGT-1B's 518 px table; the tiny reference weights
+    # (a 112 px table) at 56 px input exercise the same path cheaply.
+    cfg = replace(preset("tiny").encoder, image_size=56, pos_embed_size=112)
+    model = GeoVGGT(cfg)
+    assert layout(model) == manifest("vggt_tiny_state_dict.json")
+    model.load_state_dict(load_file(ART / "tiny_reference_weights.safetensors"), strict=True)
+    with torch.no_grad():
+        out = model.eval()(torch.rand(1, 2, 3, 56, 56))
+    assert out.depth is not None
+    assert out.depth.shape[:4] == (1, 2, 56, 56)
+    assert torch.isfinite(out.depth).all()
