@@ -6,6 +6,9 @@ more), on the demo stores' training views (:mod:`lifd.train.geometry_data`), mix
 ``imagine``, ``policy``, ``joint`` and ``staged`` read a demo store
 (``--store``, see :mod:`lifd.data.schema`). Every stage resumes a run found in ``--out`` unless
 ``--fresh`` is given; the recurrent stages run under ``torchrun`` as DDP (one process per device).
+``imagine``, ``policy`` and ``joint`` refuse to start when an upstream part (encoder, teacher,
+Imagine) is neither given nor found in its default run folder, unless ``--from-scratch`` asks
+for untrained ones.
 """
 
 from __future__ import annotations
@@ -125,6 +128,12 @@ def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action i
         "--resume",
         action="store_true",
         help="resume the run in --out (the default; kept for explicitness, --fresh overrides)",
+    )
+    parser.add_argument(
+        "--from-scratch",
+        action="store_true",
+        help="imagine/policy/joint: start the upstream parts (encoder, teacher, Imagine) that "
+        "are neither given nor found untrained, instead of refusing to",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     add_config_arguments(parser)
@@ -271,12 +280,34 @@ def check_weights(cfg: Any, path: str | Path, flag: str, what: str) -> None:  # 
         )
 
 
-def _default(given: str | None, path: str, what: str) -> str | None:
+_MAKE = {
+    "encoder": ("--encoder", "lifd train look --out runs/look-{name}"),
+    "teacher": ("--teacher", "lifd train teacher --out runs/teacher-{name}"),
+    "Imagine": ("--imagine", "lifd train imagine --store DIR --out runs/imagine-{name}"),
+}
+
+
+def _default(
+    given: str | None, path: str, what: str, *, name: str, from_scratch: bool
+) -> str | None:
+    """The upstream part's file: given, found at ``path``, or (``--from-scratch``) none.
+
+    Raises:
+        ConfigError: neither given nor found, without ``--from-scratch``: the message names
+            the file looked for and the command that makes it.
+    """
     if given is not None:
         return given
     if Path(path).is_file():
         return path
-    print(f"no {what} given or found at {path}: starting from an untrained one")
+    flag, make = _MAKE[what]
+    if not from_scratch:
+        raise ConfigError(
+            f"no {what} given ({flag}) or found at {path}: make it with "
+            f"`{make.format(name=name)}`, give {flag} PATH, or pass --from-scratch to start "
+            f"from an untrained {what}"
+        )
+    print(f"--from-scratch: no {what} given or found at {path}: starting from an untrained one")
     return None
 
 
@@ -331,14 +362,19 @@ def _run_store_stage(args: argparse.Namespace, cfg: Any, out: Path) -> int:  # n
                 _print_staged(run.report, out)
             return 0
         common["demos"] = replace(demos, cache_dir=args.cache)
-        encoder = _default(args.encoder, f"runs/look-{name}/encoder.safetensors", "encoder")
+        scratch = {"name": name, "from_scratch": args.from_scratch}
+        encoder = _default(
+            args.encoder, f"runs/look-{name}/encoder.safetensors", "encoder", **scratch
+        )
         if encoder is not None:
             check_weights(cfg, encoder, "--encoder", "encoder")
         result: Any
         if args.stage == "imagine":
             from lifd.train.imagine import train_imagine
 
-            teacher = _default(args.teacher, f"runs/teacher-{name}/teacher.safetensors", "teacher")
+            teacher = _default(
+                args.teacher, f"runs/teacher-{name}/teacher.safetensors", "teacher", **scratch
+            )
             if teacher is not None:
                 check_weights(cfg, teacher, "--teacher", "teacher")
             result = train_imagine(
@@ -347,8 +383,16 @@ def _run_store_stage(args: argparse.Namespace, cfg: Any, out: Path) -> int:  # n
         elif args.stage == "policy":
             from lifd.train.policy import train_policy
 
-            teacher = _default(args.teacher, f"runs/teacher-{name}/teacher.safetensors", "teacher")
-            imagine = _default(args.imagine, f"runs/imagine-{name}/imagine.safetensors", "Imagine")
+            teacher = _default(
+                args.teacher, f"runs/teacher-{name}/teacher.safetensors", "teacher", **scratch
+            )
+            imagine = (
+                args.imagine  # FiLM-only has no stage 3: its Imagine trains here
+                if cfg.ablation.film_only
+                else _default(
+                    args.imagine, f"runs/imagine-{name}/imagine.safetensors", "Imagine", **scratch
+                )
+            )
             if teacher is not None:
                 check_weights(cfg, teacher, "--teacher", "teacher")
             if imagine is not None:

@@ -58,10 +58,47 @@ def test_train_imagine_with_a_garbage_teacher(tmp_path, capsys) -> None:
     path = tmp_path / "teacher.safetensors"
     path.write_bytes(b"\x00" * 64)
     argv = ["train", "imagine", "--preset", "tiny", "--store", str(store), "--teacher",
-            str(path), "--out", str(tmp_path / "run"), "--quiet"]  # fmt: skip
+            str(path), "--out", str(tmp_path / "run"), "--quiet", "--from-scratch"]  # fmt: skip
     err = _error(capsys, argv)
     assert "--teacher" in err
     assert "teacher.safetensors" in err
+
+
+@pytest.mark.parametrize(
+    ("stage", "missing", "make"),
+    [
+        ("imagine", "runs/look-tiny/encoder.safetensors", "lifd train look"),
+        ("policy", "runs/look-tiny/encoder.safetensors", "lifd train look"),
+        ("joint", "runs/look-tiny/encoder.safetensors", "lifd train look"),
+    ],
+)
+def test_store_stages_refuse_missing_upstream_parts(
+    tmp_path, capsys, monkeypatch, stage, missing, make
+):
+    monkeypatch.chdir(tmp_path)  # no runs/ folder here
+    store = tmp_path / "store"
+    store.mkdir()
+    argv = ["train", stage, "--preset", "tiny", "--store", str(store), "--quiet"]
+    argv += ["--set", "policy.gripper_levels=[0.0,1.0]"]  # no look into the (empty) store
+    err = _error(capsys, argv)
+    assert missing in err
+    assert make in err
+    assert "--from-scratch" in err
+
+
+def test_missing_teacher_and_imagine_are_named_with_their_commands(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    store = tmp_path / "store"
+    store.mkdir()
+    encoder = tmp_path / "runs" / "look-tiny" / "encoder.safetensors"
+    encoder.parent.mkdir(parents=True)
+    encoder.write_bytes(b"")  # found (it is checked for fit after the lookup)
+    argv = ["train", "policy", "--preset", "tiny", "--store", str(store), "--quiet"]
+    argv += ["--encoder", str(encoder), "--set", "policy.gripper_levels=[0.0,1.0]"]
+    monkeypatch.setattr("lifd.cli.train_cmd.check_weights", lambda *a: None)
+    err = _error(capsys, argv)
+    assert "runs/teacher-tiny/teacher.safetensors" in err
+    assert "lifd train teacher" in err
 
 
 # --- output paths that cannot be created ---

@@ -75,7 +75,7 @@ def test_resume_after_an_interruption_gives_the_same_weights(tmp_path, cfg, stor
 def test_cli_trains_imagine_and_refuses_a_missing_store(tmp_path, store, cache, capsys):
     args = ["train", "imagine", "--store", str(store), "--out", str(tmp_path / "run")]
     args += ["--cache", str(cache), "--steps", "1", "--batch-size", "2", "--window", "2"]
-    args += ["--language", "hashed", "--quiet", "--preset", "tiny"]
+    args += ["--language", "hashed", "--quiet", "--preset", "tiny", "--from-scratch"]
     for item in SMALL_OVERRIDES:
         args += ["--set", item]
     assert main(args) == 0
