@@ -40,7 +40,9 @@ from lifd.errors import ConfigError
 from lifd.files import write_text_atomic
 
 __all__ = [
+    "PAPER_EXACT",
     "PRESETS",
+    "PROFILES",
     "AblationConfig",
     "ConfigSection",
     "EncoderConfig",
@@ -55,6 +57,7 @@ __all__ = [
     "from_dict",
     "load",
     "preset",
+    "profile",
     "save",
     "to_dict",
 ]
@@ -570,6 +573,10 @@ class PolicyConfig(ConfigSection):
     # average (docs/experiments.md has the measurements behind both defaults).
     chunk: int = 8
     ensemble_decay: float = 1.0
+    # The gripper classification head (ours; lifd.do.policy): trainers that read a demo store's
+    # few-valued gripper commands (lifd demo) set gripper_levels from them and the head scores
+    # the levels. False keeps eq. 7's regression head for every action component.
+    gripper_head: bool = True
 
     def _validate(self) -> None:
         self._require(len(self.hidden_sizes) > 0, "hidden_sizes", "must not be empty")
@@ -695,6 +702,9 @@ class TrainConfig(ConfigSection):
     # random gray square per step covering U(0, 0.6) of the image, with the unmasked teacher's
     # targets (ours; lifd.train.cache.build_frames). 0 trains on the clean demos only.
     occluded_copies: int = 0
+    # The token standardisations (ours; lifd.train.statistics): the condition (LST), target
+    # (S*) and scene (Ŝ) statistics the trainers set. False leaves all three the identity.
+    standardize_tokens: bool = True
 
     def _validate(self) -> None:
         self._non_negative("seed", "weight_decay", "warmup_steps", "grad_clip", "occluded_copies")
@@ -845,6 +855,42 @@ def _paper() -> LifdConfig:
 
 
 _BUILDERS = {"tiny": _tiny, "base": _base, "paper": _paper}
+
+
+PAPER_EXACT: tuple[str, ...] = (
+    "policy.chunk=1",
+    "policy.gripper_head=false",
+    "focus.reconstruction_weight=0",
+    "train.occluded_copies=0",
+    "train.standardize_tokens=false",
+    "imagine.position_scale=0",
+    "teacher.key_position_scale=0",
+    "imagine.flow_draws=1",
+)
+"""The overrides of the ``paper_exact`` profile: every addition of ours switched off (action
+chunks with temporal ensembling, the gripper classification head, the slots' reconstruction
+loss, the occluded training copies, the token standardisations, the position codes, several
+flow draws per target), leaving the paper's losses and heads. The demos' DART noise is a
+setting of the demos, not of the model: `lifd.demo.DemoScale.action_noise` (0 under the
+profile, with ``occluded_copies``)."""
+
+PROFILES: dict[str, tuple[str, ...]] = {"paper_exact": PAPER_EXACT}
+"""Named override lists (:func:`profile`)."""
+
+
+def profile(name: str, cfg: LifdConfig | None = None) -> LifdConfig:
+    """A config with a named profile's overrides applied (docs/design.md §3).
+
+    Args:
+        name: ``paper_exact``.
+        cfg: the config to change (default: the ``tiny`` preset).
+
+    Raises:
+        ConfigError: an unknown profile.
+    """
+    if name not in PROFILES:
+        raise ConfigError(f"unknown profile {name!r}; known: {', '.join(PROFILES)}")
+    return apply_overrides(cfg if cfg is not None else preset("tiny"), list(PROFILES[name]))
 
 
 def preset(name: str) -> LifdConfig:

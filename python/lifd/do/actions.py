@@ -85,13 +85,14 @@ def with_store_gripper_levels(config: LifdConfig, store: str | os.PathLike[str])
         store: the demo store the policy trains on (its ``action`` field).
 
     Returns:
-        The config, changed only in ``policy.gripper_levels``.
+        The config, changed only in ``policy.gripper_levels`` (never under
+        ``policy.gripper_head = false``: eq. 7's regression head).
     """
     from dataclasses import replace
 
     from lifd.data.store import EpisodeStore
 
-    if config.policy.gripper_levels:
+    if config.policy.gripper_levels or not config.policy.gripper_head:
         return config
     with EpisodeStore.open(store) as demos:
         parts = [demos.read(i, "action") for i in range(len(demos))]

@@ -345,7 +345,7 @@ def _set_statistics(
     set_imagine_statistics(imagine, TrainData(frames, targets, held_out=held_out, seed=seed))
     scenes = scene_cache(frames, imagine, config, scene_steps, progress=progress)
     split = TrainData(frames, None, scenes, held_out=held_out, seed=seed)
-    set_scene_statistics(parts.policy.readout, split)
+    set_scene_statistics(parts.policy.readout, split, standardize=config.train.standardize_tokens)
 
 
 def train_joint(

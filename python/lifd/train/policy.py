@@ -69,7 +69,11 @@ from lifd.train.parts import (
     scored_episodes,
     setup_run,
 )
-from lifd.train.statistics import set_scene_statistics, store_trained_with
+from lifd.train.statistics import (
+    set_imagine_statistics,
+    set_scene_statistics,
+    store_trained_with,
+)
 from lifd.train.windows import Normalizer, TrainData, WindowBatch
 
 __all__ = [
@@ -396,8 +400,8 @@ def train_policy(
     if imagine_path is not None:
         load_module(imagine, imagine_path, "Imagine")
     elif film:
-        lst = TrainData(caches.frames, held_out=held_out, seed=config.train.seed).train_lst()
-        imagine.set_condition_statistics(lst)
+        lst_data = TrainData(caches.frames, held_out=held_out, seed=config.train.seed)
+        set_imagine_statistics(imagine, lst_data)
     imagine.requires_grad_(False)
 
     def policy_data() -> TrainData:
@@ -439,7 +443,7 @@ def train_policy(
 
     data = policy_data()
     parts = fresh_policy(config, data.normalizer()).to(where.device).train()
-    set_scene_statistics(parts.readout, data)
+    set_scene_statistics(parts.readout, data, standardize=config.train.standardize_tokens)
     held = scored_episodes(data)
     before = score(data)
     trained: nn.Module = parts

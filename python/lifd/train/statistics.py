@@ -50,13 +50,22 @@ def set_imagine_statistics(imagine: Imagine, data: TrainData) -> None:
         imagine: the Imagine to standardise.
         data: the frames (and targets) of the demo store with its train / held-out split.
     """
+    if not imagine.config.train.standardize_tokens:
+        return  # train.standardize_tokens = false: the identity (the paper's model)
     if data.targets is not None:
         imagine.set_target_statistics(data.train_targets())
     imagine.set_condition_statistics(data.train_lst())
 
 
-def set_scene_statistics(readout: SceneReadout, data: TrainData) -> None:
-    """Set the Focus readout's scene statistics from ``data``'s cached ``Ŝ_t``."""
+def set_scene_statistics(
+    readout: SceneReadout, data: TrainData, *, standardize: bool = True
+) -> None:
+    """Set the Focus readout's scene statistics from ``data``'s cached ``Ŝ_t``.
+
+    Nothing is set (the identity) under ``train.standardize_tokens = false``.
+    """
+    if not standardize:
+        return
     readout.set_scene_statistics(data.train_scenes())
 
 
