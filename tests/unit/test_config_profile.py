@@ -14,12 +14,16 @@ def test_paper_exact_turns_every_addition_off_and_changes_no_default():
     tiny = preset("tiny")
     exact = profile("paper_exact")
     assert (tiny.policy.chunk, exact.policy.chunk) == (8, 1)
-    assert tiny.policy.gripper_head and not exact.policy.gripper_head
+    assert tiny.policy.gripper_head
+    assert not exact.policy.gripper_head
     assert (tiny.focus.reconstruction_weight, exact.focus.reconstruction_weight) == (1.0, 0.0)
-    assert tiny.train.standardize_tokens and not exact.train.standardize_tokens
+    assert tiny.train.standardize_tokens
+    assert not exact.train.standardize_tokens
     assert exact.train.occluded_copies == 0
-    assert tiny.imagine.position_scale > 0 and exact.imagine.position_scale == 0
-    assert tiny.teacher.key_position_scale > 0 and exact.teacher.key_position_scale == 0
+    assert tiny.imagine.position_scale > 0
+    assert exact.imagine.position_scale == 0
+    assert tiny.teacher.key_position_scale > 0
+    assert exact.teacher.key_position_scale == 0
     assert exact.imagine.flow_draws == 1
     assert apply_overrides(tiny, list(PAPER_EXACT)) == exact
     assert profile("paper_exact", preset("base")).name == "base"

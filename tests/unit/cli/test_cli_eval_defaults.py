@@ -33,8 +33,23 @@ def folders(tmp_path_factory):
 
 def _settings(tmp_path, *argv):
     args = build_parser().parse_args(
-        ["eval", "--tasks", "OM", "--seeds", "1", "--rollouts", "1", "--no-record"]
-        + ["--videos", "0", "--baselines", "none", "--out", str(tmp_path / "out"), *argv]
+        [
+            "eval",
+            "--tasks",
+            "OM",
+            "--seeds",
+            "1",
+            "--rollouts",
+            "1",
+            "--no-record",
+            "--videos",
+            "0",
+            "--baselines",
+            "none",
+            "--out",
+            str(tmp_path / "out"),
+            *argv,
+        ]
     )
     methods = parse_methods(args)
     return methods, run_settings(args, methods)
