@@ -276,3 +276,38 @@ def test_cli_trains_on_several_stores_and_names_a_store_without_views(
     code = main(["train", "look", "--procedural-weight", "0.5", "--out", str(tmp_path / "y")])
     assert code != 0
     assert "--procedural-weight" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # a real UR5e store (MuJoCo episodes) and 40 stage-1 steps
+def test_stage_1_on_a_generated_store_lowers_every_loss_and_the_held_out_depth_error(
+    tmp_path, small, no_gl
+):
+    pytest.importorskip("mujoco")
+    from lifd.data.generate import GenerateConfig, generate
+    from lifd.errors import GLUnavailableError
+
+    gen = GenerateConfig(
+        tasks=("LR", "OM"), demos=2, resolution=(32, 32), view_resolution=(56, 56), view_every=8
+    )
+    try:
+        generate(gen, tmp_path / "demos", progress=False)
+    except GLUnavailableError as exc:  # pragma: no cover (machines without EGL/OSMesa)
+        no_gl(exc)
+    torch.manual_seed(0)
+    run = train_look(
+        small,
+        tmp_path / "run",
+        views=3,
+        held_out=2,
+        stores=[tmp_path / "demos"],
+        options=RunOptions(steps=40, batch_size=4, progress=False),
+    )
+    for key in ("loss", "loss_cam", "loss_depth", "loss_pmap", "loss_track"):
+        first = sum(r[key] for r in run.history[:5]) / 5
+        last = sum(r[key] for r in run.history[-5:]) / 5
+        assert last < first, (key, first, last)
+    assert run.after["depth_abs_rel"] < run.before["depth_abs_rel"]
+    assert run.after["loss"] < run.before["loss"]
+    data = run.encoder["adaptation"]["data"]
+    assert [d["source"] for d in data] == ["store"]
+    assert data[0]["held_out_frames"] > 0
