@@ -148,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
 
         check_checkpoint(args.policy, args.preset)
         line = checkpoint_settings(args.policy, steps=args.steps, device=args.device)
-        print(f"policy {args.policy}: {line}")
+        print(f"policy {args.policy}: {line}", file=sys.stderr)  # stdout is the JSON summary
     result = deploy(config)
     print(json.dumps(result.summary, indent=1))
     if result.error is not None:
