@@ -47,6 +47,7 @@ import numpy as np
 
 from lifd.config import LifdConfig, apply_overrides, to_dict
 from lifd.errors import ConfigError
+from lifd.look.provenance import describe_start
 
 __all__ = [
     "DEMO_TASKS",
@@ -701,6 +702,8 @@ def _encoder_note(record: Mapping[str, Any] | None) -> str:
         begin = "random init (no geometry-pretrained weights)"
     elif start.get("kind") == "file":
         begin = f"`{start.get('path')}` (sha256 {str(start.get('sha256'))[:12]})"
+    elif start.get("kind") == "shipped":
+        begin = f"{describe_start(start)} (geometry-pretrained by lifd)"
     else:
         begin = str(start)
     how = record.get("adaptation") or {}

@@ -24,6 +24,7 @@ from lifd.config import EncoderConfig
 from lifd.errors import ShapeError
 from lifd.layers.lora import LoRA, LoRAConfig
 from lifd.look.provenance import encoder_record
+from lifd.look.registry import resolve_weights
 from lifd.look.vggt import HEADS, GeometryOutput, GeoVGGT, check_images
 from lifd.look.weights import load_vggt_weights
 
@@ -65,13 +66,22 @@ class LookEncoder(nn.Module):
             )
 
     def load_backbone(self, path: str | os.PathLike[str]) -> None:
-        """Load an official VGGT checkpoint into ``vggt`` strictly (adapters stay as they are).
+        """Load a VGGT checkpoint into ``vggt`` strictly (adapters stay as they are).
+
+        Args:
+            path: a file (an official VGGT checkpoint, a pretraining run's
+                ``backbone.safetensors``) or a shipped name (:mod:`lifd.look.registry`,
+                e.g. ``"lifd-tiny-geo"``), as ``encoder.weights`` holds it.
 
         Raises:
-            CheckpointError: the file does not fit (keys listed).
+            ConfigError: a bare name that is neither shipped nor a file (shipped names listed).
+            CheckpointError: the file does not fit (keys listed), or a shipped file's SHA-256
+                differs from its record.
         """
-        load_vggt_weights(self.vggt, path)
-        self.origin = encoder_record(os.fspath(path))
+        weights = os.fspath(path)
+        resolved = resolve_weights(weights)
+        load_vggt_weights(self.vggt, resolved.path if resolved is not None else weights)
+        self.origin = encoder_record(weights)
 
     def forward(self, images: Tensor, query_points: Tensor | None = None) -> GeometryOutput:
         """Multi-frame geometry, as VGGT: see :meth:`GeoVGGT.forward`.
@@ -109,8 +119,14 @@ class LookEncoder(nn.Module):
         self.requires_grad_(False)
         self.eval()
 
-    def adaptation_parameters(self) -> Iterator[nn.Parameter]:
+    def adaptation_parameters(self, *, full: bool = False) -> Iterator[nn.Parameter]:
         """What stage 1 trains: the LoRA adapters and every head (the backbone stays frozen).
+
+        Args:
+            full: train the backbone too (patch embedding, frame and global blocks), with the
+                heads and any adapters: geometry pretraining from scratch, the part VGGT's
+                own pretraining plays (``lifd train look --recipe pretrain``). The LST
+                projection is never trained here (no geometry loss reaches it).
 
         Yields:
             Parameters with ``requires_grad`` set to True by this call.
@@ -124,7 +140,7 @@ class LookEncoder(nn.Module):
                 param.requires_grad_(True)
                 yield param
         # Without adapters the backbone would learn nothing; train it in full then.
-        if self.lora is None:
+        if full or self.lora is None:
             for param in self.vggt.aggregator.parameters():
                 if param is not self.vggt.aggregator.patch_embed.mask_token:
                     param.requires_grad_(True)

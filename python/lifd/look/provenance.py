@@ -10,52 +10,87 @@ carries one *encoder record*, a JSON object of two parts::
      "file": "runs/look-tiny/encoder.safetensors", "sha256": "..."}   # when read from a file
 
 ``start`` says what the encoder held before stage 1: ``random init`` (seeded by
-``train.seed``), or ``file`` with the path and the SHA-256 of its bytes (VGGT-1B's official
-checkpoint is such a file). ``adaptation`` is None for an encoder no stage 1 touched, or what
-stage 1 did: steps, trained parameters, and the data sources with their mixing weights. ``file``
-and ``sha256`` name the stage-1 weights a later stage loaded; the record beside them (the run
-folder's ``report.json``) supplies the rest, and ``unknown`` stands where it is missing.
+``train.seed``), ``shipped`` weights by name (:mod:`lifd.look.registry`: the name, the
+SHA-256, the commit and recipe that made them), or ``file`` with the path and the SHA-256 of
+its bytes (VGGT-1B's official checkpoint is such a file). :func:`describe_start` says it in one
+phrase, e.g. ``shipped lifd-tiny-geo sha256 <hex>``. ``adaptation`` is None for an encoder
+no stage 1 touched, or what stage 1 did: steps, trained parameters, and the data sources with
+their mixing weights. ``file`` and ``sha256`` name the stage-1 weights a later stage loaded;
+the record beside them (the run folder's ``report.json``) supplies the rest, and ``unknown``
+stands where it is missing.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-__all__ = ["encoder_record", "sha256_file", "stage1_record", "starting_weights"]
+from lifd.errors import CheckpointError, ConfigError
+from lifd.look.registry import resolve_weights, sha256_file
 
-_CHUNK = 1 << 20
-
-
-def sha256_file(path: str | os.PathLike[str]) -> str:
-    """Hex SHA-256 of a file's bytes, read in 1 MiB chunks."""
-    digest = hashlib.sha256()
-    with Path(path).open("rb") as f:
-        while chunk := f.read(_CHUNK):
-            digest.update(chunk)
-    return digest.hexdigest()
+__all__ = [
+    "describe_start",
+    "encoder_record",
+    "sha256_file",
+    "stage1_record",
+    "starting_weights",
+]
 
 
 def starting_weights(weights: str) -> dict[str, Any]:
     """The ``start`` part of an encoder record for ``encoder.weights``.
 
     Args:
-        weights: ``encoder.weights``: ``""`` (random init) or a backbone checkpoint's path.
+        weights: ``encoder.weights``: ``""`` (random init), a shipped name
+            (:mod:`lifd.look.registry`) or a backbone checkpoint's path.
 
     Returns:
-        ``{"kind": "random init"}`` or ``{"kind": "file", "path": ..., "sha256": ...}``
-        (``sha256`` None when the file cannot be read).
+        ``{"kind": "random init"}``, ``{"kind": "shipped", "name", "sha256", "path",
+        "commit", "recipe"}`` (from the registry's record) or ``{"kind": "file", "path": ...,
+        "sha256": ...}`` (``sha256`` None when the file cannot be read).
     """
     if not weights:
         return {"kind": "random init"}
+    try:
+        resolved = resolve_weights(weights)
+    except (ConfigError, CheckpointError):
+        resolved = None
+    if resolved is not None and resolved.shipped is not None:
+        entry = resolved.shipped
+        return {
+            "kind": "shipped",
+            "name": entry.name,
+            "sha256": entry.sha256,
+            "path": str(entry.path),
+            "commit": entry.record.get("commit"),
+            "recipe": entry.record.get("recipe"),
+        }
     try:
         digest: str | None = sha256_file(weights)
     except OSError:
         digest = None
     return {"kind": "file", "path": str(weights), "sha256": digest}
+
+
+def describe_start(start: Mapping[str, Any] | str) -> str:
+    """One phrase for a record's ``start``.
+
+    ``random init``, ``shipped <name> sha256 <hex>``, ``file <path> sha256 <hex>``, or the
+    value itself when it is none of them (``unknown``).
+    """
+    if not isinstance(start, Mapping):
+        return str(start)
+    kind = start.get("kind")
+    if kind == "random init":
+        return "random init"
+    if kind == "shipped":
+        return f"shipped {start.get('name')} sha256 {start.get('sha256')}"
+    if kind == "file":
+        return f"file {start.get('path')} sha256 {start.get('sha256')}"
+    return str(dict(start))
 
 
 def encoder_record(weights: str, adaptation: dict[str, Any] | None = None) -> dict[str, Any]:
