@@ -279,7 +279,9 @@ class StoreGeometrySource:
             )
         return out
 
-    def draw(self, batch: int, seed: int, *, held_out: bool = False) -> GeometryBatch:
+    def draw(
+        self, batch: int, seed: int, *, held_out: bool = False, store: int | None = None
+    ) -> GeometryBatch:
         """``batch`` elements drawn with their own generator seeded by ``seed``.
 
         Args:
@@ -287,6 +289,7 @@ class StoreGeometrySource:
             seed: the same seed gives the same batch.
             held_out: draw from the held-out episodes (falls back to the training ones where
                 no task holds any out).
+            store: draw from this store (index into ``stores``) only; None: all of them.
 
         Returns:
             A :class:`GeometryBatch` of B elements, S = ``views`` frames each, the anchor first,
@@ -294,7 +297,9 @@ class StoreGeometrySource:
         """
         gen = torch.Generator().manual_seed(seed)
         groups = self.held_groups if held_out and self.has_held_out else self.train_groups
-        stores = [i for i, g in enumerate(groups) if g]
+        stores = [i for i, g in enumerate(groups) if g and store in (None, i)]
+        if not stores:
+            raise ConfigError(f"demo store {store} holds no episodes to draw from")
         items = []
         for _ in range(batch):
             s = stores[int(torch.randint(len(stores), (1,), generator=gen))]
@@ -350,9 +355,17 @@ class StoreGeometrySource:
             chosen = [frame.anchor, *(names.index(c) for c in cameras)]
         return self._element(frame, chosen, torch.Generator().manual_seed(seed))
 
-    def held_out(self, count: int, batch: int) -> list[GeometryBatch]:
-        """``count`` fixed held-out batches of ``batch`` elements (unseen seeds)."""
-        return [self.draw(batch, _HELD_OUT_SEED + i, held_out=True) for i in range(count)]
+    def held_out(self, count: int, batch: int, *, store: int | None = None) -> list[GeometryBatch]:
+        """``count`` fixed held-out batches of ``batch`` elements (unseen seeds).
+
+        Args:
+            count: batches.
+            batch: B per batch.
+            store: only this store's held-out episodes (per-suite scores); None: all stores.
+        """
+        return [
+            self.draw(batch, _HELD_OUT_SEED + i, held_out=True, store=store) for i in range(count)
+        ]
 
     def _element(self, frame: _Frame, chosen: list[int], gen: torch.Generator) -> GeometryBatch:
         """One element: the chosen views of one stored step as a batch of one."""

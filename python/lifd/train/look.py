@@ -141,6 +141,7 @@ def train_look(
     options: RunOptions | None = None,
     stores: Sequence[str | os.PathLike[str]] = (),
     procedural_weight: float | None = None,
+    full: bool = False,
 ) -> LookRun:
     """Adapt the Look encoder geometrically and write the run folder.
 
@@ -159,6 +160,8 @@ def train_look(
         stores: demo stores whose training views feed stage 1 (ignored when ``data`` is given).
         procedural_weight: the share of procedural scenes in each batch, in [0, 1]; default 1
             without stores, 0 with them.
+        full: train the backbone too, not only the adapters and heads
+            (:meth:`LookEncoder.adaptation_parameters`): geometry pretraining.
 
     The report's ``encoder`` entry names the starting weights and the adaptation (steps,
     trained parameters, data sources with their weights: :mod:`lifd.look.provenance`).
@@ -214,7 +217,7 @@ def train_look(
     encoder = LookEncoder(config.encoder)
     if config.encoder.weights:
         encoder.load_backbone(config.encoder.weights)
-    params = list(encoder.adaptation_parameters())
+    params = list(encoder.adaptation_parameters(full=full))
     encoder.to(device).train()
     optim = torch.optim.AdamW(params, lr=config.train.lr, weight_decay=config.train.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(optim, warmup_cosine(config, steps))
@@ -277,7 +280,7 @@ def train_look(
         {
             "stage": "look",
             "steps": steps,
-            "trains": "lora + heads" if encoder.lora is not None else "backbone + heads",
+            "trains": _trains(encoder, full=full),
             "data": sources,
         },
     )
@@ -303,6 +306,12 @@ def train_look(
     }
     (out / "report.json").write_text(json.dumps(report, indent=1))
     return run
+
+
+def _trains(encoder: LookEncoder, *, full: bool) -> str:
+    if encoder.lora is None:
+        return "backbone + heads"
+    return "backbone + lora + heads" if full else "lora + heads"
 
 
 def _to(batch: GeometryBatch, device: torch.device) -> GeometryBatch:
