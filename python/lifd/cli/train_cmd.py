@@ -72,6 +72,26 @@ def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action i
         "--store, 1 without)",
     )
     parser.add_argument(
+        "--recipe",
+        choices=("pretrain",),
+        default=None,
+        help="look: geometry pretraining: generate UR5e (OM, SA, HTR, LR) and MetaWorld demo "
+        "stores into --out, train backbone + heads end to end, report per-suite held-out "
+        "geometry (lifd.train.pretrain)",
+    )
+    parser.add_argument(
+        "--scale",
+        choices=("smoke", "cpu"),
+        default="smoke",
+        help="--recipe pretrain: smoke (minutes, measures nothing) or cpu (the shipped scale)",
+    )
+    parser.add_argument(
+        "--ship",
+        metavar="NAME",
+        default=None,
+        help="--recipe pretrain: register the weights as NAME in lifd/weights/ afterwards",
+    )
+    parser.add_argument(
         "--teacher",
         metavar="PATH",
         default=None,
@@ -153,6 +173,8 @@ def run(args: argparse.Namespace) -> int:
     stores: list[str] = args.store or []
     if args.stage != "look" and args.procedural_weight is not None:
         raise ConfigError("--procedural-weight applies to lifd train look only")
+    if args.recipe is not None or args.ship is not None:
+        return _run_recipe(args, cfg, out)
     if args.stage in _STORE_STAGES:
         if len(stores) > 1:
             raise ConfigError(f"lifd train {args.stage} reads one --store, got {len(stores)}")
@@ -456,3 +478,34 @@ def _print_staged(report: dict[str, Any], out: Path) -> None:
         cells.append(f"{l1['film_only']:.4f}")
     print(format_table(header, [cells]))
     print(f"wrote {out}/report.json")
+
+
+def _run_recipe(args: argparse.Namespace, cfg: Any, out: Path) -> int:  # noqa: ANN401
+    """``lifd train look --recipe pretrain [--scale S] [--ship NAME]``."""
+    if args.stage != "look" or args.recipe != "pretrain":
+        raise ConfigError("--recipe pretrain (and --ship) apply to lifd train look only")
+    if args.store or args.procedural_weight is not None:
+        raise ConfigError(
+            "--recipe pretrain makes its own stores; drop --store/--procedural-weight"
+        )
+    from lifd.train.pretrain import pretrain_look, ship_pretrained
+
+    if args.out is None:
+        out = Path(f"runs/pretrain-{cfg.name}-{args.scale}")
+    report = pretrain_look(
+        out, args.scale, base=cfg, progress=not args.quiet, resume=not args.fresh
+    )
+    for label, scores in report["held_out"].items():
+        b, a = scores["before"], scores["after"]
+        print(
+            f"{label}: depth AbsRel {b['depth_abs_rel']:.3f} -> {a['depth_abs_rel']:.3f}, "
+            f"rotation {b['rotation_median_deg']:.1f} -> {a['rotation_median_deg']:.1f} deg"
+        )
+    print(
+        f"wrote {out / 'encoder.safetensors'}, {out / 'backbone.safetensors'}, "
+        f"{out / 'report.json'} ({report['seconds']['total']:.0f} s)"
+    )
+    if args.ship:
+        entry = ship_pretrained(out, args.ship)
+        print(f"shipped {entry.name} sha256 {entry.sha256} ({entry.bytes} bytes) at {entry.path}")
+    return 0
