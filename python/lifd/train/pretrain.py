@@ -219,7 +219,7 @@ def _generate_stores(
         else:
             reason = f"MetaWorld skipped: it does not import here ({unavailable_reason()})"
             warnings.warn(reason, stacklevel=2)
-            log["metaworld"] = {"skipped": reason}
+            log["metaworld"] = {"unavailable": reason}
     stores: dict[str, Path] = {}
     for label, gen in jobs:
         started = time.perf_counter()
