@@ -492,4 +492,169 @@ mod tests {
             "mean deviation {mean} vs {polyline}"
         );
     }
+
+    /// Chunks of `n` waypoints 0.1 s apart along `reference`, the first 0.1 s after the chunk's
+    /// cycle starts, a chunk every 0.6 s, each received `delay` s into its cycle (after the
+    /// previous chunk's end when `delay` is positive and `n` is 6): what a 10 Hz chunked policy
+    /// hands the loop. Returns the samples and the states at each tick's time.
+    fn follow_chunks(
+        s: &mut Streamer,
+        plan: &mut Schedule,
+        reference: &dyn Fn(f64) -> Joints,
+        n: u32,
+        delay: f64,
+        until: f64,
+    ) -> Vec<(f64, JointState)> {
+        let dt = s.dt();
+        let mut out = Vec::new();
+        let mut cycle = 0.0;
+        while s.time() < until - dt / 2.0 {
+            let now = s.time();
+            if now >= cycle + delay - 1e-9 {
+                for k in 1..=n {
+                    let t = cycle + 0.1 * f64::from(k);
+                    plan.schedule_waypoint(&reference(t), t, now + dt).unwrap();
+                }
+                cycle += 0.6;
+            }
+            let state = s.follow(plan).unwrap();
+            out.push((s.time(), state));
+        }
+        out
+    }
+
+    #[test]
+    fn a_constant_velocity_chunk_stream_is_tracked_without_stopping_at_waypoints() {
+        let limits = JointLimits::ur5e();
+        let speed = 0.3;
+        let reference = |t: f64| -> Joints {
+            let mut q = HOME;
+            q[0] += speed * t;
+            q[3] -= 0.5 * speed * t;
+            q
+        };
+        // Chunk ends met by the next chunk before (delay 0.05, 8 waypoints: the overlap
+        // replaces the future) and after them (delay 0.02, 6 waypoints: the plan holds the last
+        // waypoint until the next chunk comes).
+        for (n, delay) in [(8, 0.05), (6, 0.02)] {
+            for dt in [0.008, 0.002] {
+                let mut s = Streamer::new(limits, dt, HOME, 0.0).unwrap();
+                let mut plan = schedule();
+                let out = follow_chunks(&mut s, &mut plan, &reference, n, delay, 6.0);
+                let mut samples = vec![JointState::at_rest(HOME)];
+                samples.extend(out.iter().map(|(_, st)| *st));
+                assert_within_limits(&samples, dt, &limits);
+                let (mut lag, mut slowest) = (0.0_f64, f64::INFINITY);
+                for (t, st) in out.iter().filter(|(t, _)| *t > 1.5) {
+                    let r = reference(*t);
+                    lag = lag.max((0..DOF).map(|j| (st.q[j] - r[j]).abs()).fold(0.0, f64::max));
+                    slowest = slowest.min(st.qd[0]);
+                }
+                // Never stops at a waypoint or a chunk's end, and stays on the line.
+                assert!(
+                    slowest > 0.8 * speed,
+                    "n {n} dt {dt}: slowed to {slowest} rad/s"
+                );
+                assert!(lag < 0.01, "n {n} dt {dt}: lag {lag} rad");
+            }
+        }
+    }
+
+    #[test]
+    fn a_chunk_replacement_changes_velocity_only_as_the_jerk_limit_allows() {
+        let limits = JointLimits::ur5e();
+        let dt = 0.008;
+        let mut s = Streamer::new(limits, dt, HOME, 0.0).unwrap();
+        let mut plan = schedule();
+        let forward = |t: f64| -> Joints {
+            let mut q = HOME;
+            q[0] += 0.3 * t;
+            q[1] += 0.1 * t;
+            q
+        };
+        let mut samples = vec![*s.state()];
+        samples.extend(
+            follow_chunks(&mut s, &mut plan, &forward, 8, 0.05, 2.0)
+                .iter()
+                .map(|(_, st)| *st),
+        );
+        // A new chunk that disagrees with the last one: back along joint 0, earlier than the
+        // plan's last waypoint, so it replaces the plan's future from now.
+        let now = s.time();
+        let from = s.state().q;
+        for k in 1..=8 {
+            let t = now + 0.1 * f64::from(k);
+            let mut q = from;
+            q[0] -= 0.05 * f64::from(k);
+            q[2] += 0.02 * f64::from(k);
+            plan.schedule_waypoint(&q, t, now + dt).unwrap();
+        }
+        for _ in 0..250 {
+            samples.push(s.follow(&plan).unwrap());
+        }
+        assert_within_limits(&samples, dt, &limits);
+        for w in samples.windows(2) {
+            for j in 0..DOF {
+                // Within one tick of jerk at most J: v1 = v0 + a0 dt + (at most J dt^2 / 2).
+                let jump = w[1].qd[j] - w[0].qd[j] - w[0].qdd[j] * dt;
+                assert!(
+                    jump.abs() <= 0.5 * limits.jerk[j] * dt * dt * (1.0 + 1e-6) + 1e-12,
+                    "velocity jump {jump} on joint {j}"
+                );
+            }
+        }
+        // It turned around and follows the new chunk.
+        assert!(s.state().qd[0] < 0.0 || s.is_settled());
+    }
+
+    #[test]
+    fn random_chunk_streams_respect_the_limits_and_end_at_rest_on_the_last_waypoint() {
+        let limits = JointLimits::ur5e();
+        for (dt, seed) in [(0.008, 3_u64), (0.002, 5)] {
+            let mut rng = Rng(seed);
+            let mut s = Streamer::new(limits, dt, HOME, 0.0).unwrap();
+            let mut plan = schedule();
+            let mut samples = vec![*s.state()];
+            let mut last = HOME;
+            let mut q = HOME;
+            let mut next_chunk = 0.0;
+            while s.time() < 12.0 {
+                let now = s.time();
+                if now >= next_chunk - 1e-9 && now < 10.0 {
+                    // Late chunks (the first actions dropped), replacements and gaps.
+                    let skip = rng.next_u64() % 3;
+                    let n = 4 + rng.next_u64() % 5;
+                    for k in skip..n {
+                        let t = now - 0.05 + 0.1 * (k as f64);
+                        q = random_joints(&mut rng, &q, 0.08);
+                        if plan.schedule_waypoint(&q, t, now + dt).unwrap()
+                            != WaypointOutcome::Ignored
+                        {
+                            last = q;
+                        }
+                    }
+                    next_chunk = now + rng.uniform(0.2, 0.9);
+                }
+                if rng.uniform(0.0, 1.0) < 0.001 {
+                    // A stop in the middle, then the stream goes on from wherever it halted.
+                    s.stop();
+                    while !s.is_settled() {
+                        samples.push(s.update().unwrap());
+                    }
+                    plan.reset(s.state().q, s.time()).unwrap();
+                    last = s.state().q;
+                    q = last;
+                }
+                samples.push(s.follow(&plan).unwrap());
+            }
+            for _ in 0..(3.0 / dt) as usize {
+                samples.push(s.follow(&plan).unwrap());
+            }
+            assert_within_limits(&samples, dt, &limits);
+            assert!(s.is_settled());
+            for j in 0..DOF {
+                assert!((s.state().q[j] - last[j]).abs() < 1e-9, "joint {j}");
+            }
+        }
+    }
 }
