@@ -659,8 +659,8 @@ mod tests {
             }
             assert_within_limits(&samples, dt, &limits);
             assert!(s.is_settled());
-            for (j, (got, want)) in s.state().q.iter().zip(&last).enumerate() {
-                assert!((got - want).abs() < 1e-9, "joint {j}");
+            for j in 0..DOF {
+                assert!((s.state().q[j] - last[j]).abs() < 1e-9, "joint {j}");
             }
         }
     }
