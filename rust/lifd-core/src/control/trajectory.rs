@@ -11,16 +11,9 @@
 //! milliseconds, and a target velocity the state cannot reach in one tick makes it back up first:
 //! the "rollback" of `docs/dp-baseline.md` §3). Instead it aims at the *next waypoint*, to be
 //! reached *at its time*, passing through it with the velocity and acceleration of a smooth
-//! interpolation of the neighbouring waypoints (at rest where a joint turns around; at the last
-//! waypoint of a streamed plan, with the velocity of the segment into it, so that the stream does
-//! not brake before every chunk's end; at rest at a lone waypoint or the end of a `servo` move).
-//! Ruckig's `minimum_duration` makes the arrival exactly on time whenever the limits allow it.
-//! When the exact pass-through velocities make the time-synchronised plan late (Ruckig's blocked
-//! durations: a joint that cannot be slowed down to the slowest joint's time with its velocity),
-//! the streamer re-times it once at the earliest common time, the other joints passing with the
-//! velocity a constant acceleration over the segment ends with, and keeps the less late plan.
-//! When the limits still do not allow the time, the following ticks aim at the waypoint after the
-//! missed one, so a stream
+//! interpolation of the neighbouring waypoints (at rest where a joint turns around, and at the last
+//! one). Ruckig's `minimum_duration` makes the arrival exactly on time whenever the limits allow
+//! it. When they do not, the following ticks aim at the waypoint after the missed one, so a stream
 //! that fell behind catches up along the plan instead of arriving late at every waypoint in turn
 //! (each late arrival would start the next segment behind, and the lag would compound). All joints
 //! stay time-synchronised (Ruckig's mixed per-joint synchronisation stretches the synchronised

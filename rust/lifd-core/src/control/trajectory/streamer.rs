@@ -10,9 +10,6 @@ use super::{check_time, JointLimits, JointState, JointTarget, Schedule, DOF};
 use crate::control::kinematics::Joints;
 use crate::{InputError, Result};
 
-/// A timed target planned later than this (seconds) is late.
-const LATE_TOLERANCE: f64 = 1e-6;
-
 /// What the streamer is asked to do.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Goal {
@@ -172,7 +169,7 @@ impl Streamer {
         self.set_target(&target)?;
         let plans = self.plans;
         let state = self.update()?;
-        if self.plans != plans && self.lateness > LATE_TOLERANCE {
+        if self.plans != plans && self.lateness > 1e-6 {
             if let Some(at) = target.at {
                 self.behind_until = self.behind_until.max(at);
             }
@@ -276,12 +273,9 @@ impl Streamer {
         }
         let mut result = self.run_ruckig();
         if ok(&result) && self.output.new_calculation {
-            self.lateness = self.planned_lateness();
-            if let (Goal::Target(t), Plan::Target) = (goal, plan) {
-                if self.lateness > LATE_TOLERANCE && !t.is_at_rest() {
-                    result = self.retime_pass_through(&t, result);
-                }
-            }
+            self.lateness = self.input.minimum_duration.map_or(0.0, |wanted| {
+                (self.output.trajectory.get_duration() - wanted).max(0.0)
+            });
         }
         if !ok(&result) {
             // The plan as asked is infeasible (e.g. a pass-through velocity next to a position
@@ -348,68 +342,6 @@ impl Streamer {
         self.output.pass_to_input(&mut self.input);
         self.ticks += 1;
         Ok(self.state)
-    }
-
-    /// How much later than its `minimum_duration` the trajectory just computed arrives.
-    fn planned_lateness(&self) -> f64 {
-        self.input.minimum_duration.map_or(0.0, |wanted| {
-            (self.output.trajectory.get_duration() - wanted).max(0.0)
-        })
-    }
-
-    /// A timed pass-through target came out late. Either some joint cannot make it on time
-    /// on its own, or (the common case on a policy's stream) every joint can reach it on its
-    /// own by the earliest common time but some joint cannot be slowed down to that time with
-    /// its pass-through velocity (Ruckig's blocked durations), and Ruckig takes the next
-    /// feasible duration, often several times longer: the stream falls behind the plan.
-    /// Retries once at the earliest common time `T` (the asked time, or the slowest joint's
-    /// own minimum), every joint that is not the slowest passing with the velocity a constant
-    /// acceleration from its current velocity ends with over the segment (`2 dq / T - v`,
-    /// clamped into the limits). Keeps the less late plan (the original one on a tie).
-    /// Position, limits and jerk limits are unchanged; only pass-through velocities change.
-    fn retime_pass_through(
-        &mut self,
-        target: &JointTarget,
-        first: std::result::Result<RuckigResult, RuckigError>,
-    ) -> std::result::Result<RuckigResult, RuckigError> {
-        let Some(wanted) = self.input.minimum_duration else {
-            return first;
-        };
-        let own: [f64; DOF] = {
-            let d = self.output.trajectory.get_independent_min_durations();
-            std::array::from_fn(|j| d[j])
-        };
-        let earliest = (0..DOF).map(|j| own[j]).fold(wanted, f64::max);
-        let late_first = self.lateness;
-        let (q0, v0) = (self.state.q, self.state.qd);
-        let mut qd = target.qd;
-        let mut qdd = target.qdd;
-        for j in 0..DOF {
-            if own[j] < earliest - LATE_TOLERANCE {
-                let v = 2.0 * (target.q[j] - q0[j]) / earliest - v0[j];
-                (qd[j], qdd[j]) = self.limits.feasible_pass_through(j, v, 0.0);
-            }
-        }
-        self.input.target_velocity = DataArrayOrVec::Stack(qd);
-        self.input.target_acceleration = DataArrayOrVec::Stack(qdd);
-        let retry = self.run_ruckig();
-        if ok(&retry) {
-            let late = self.planned_lateness();
-            if late < late_first - LATE_TOLERANCE {
-                self.lateness = late;
-                return retry;
-            }
-        }
-        // The original plan again (Ruckig recomputes it: its input differs from the retry's).
-        self.input.target_velocity = DataArrayOrVec::Stack(target.qd);
-        self.input.target_acceleration = DataArrayOrVec::Stack(target.qdd);
-        self.lateness = late_first;
-        let again = self.run_ruckig();
-        if ok(&again) {
-            again
-        } else {
-            first
-        }
     }
 
     fn run_ruckig(&mut self) -> std::result::Result<RuckigResult, RuckigError> {
@@ -659,78 +591,5 @@ mod tests {
         }
         assert_within_limits(&samples, 0.002, &limits);
         assert_eq!(s.plan_count(), 10_000);
-    }
-
-    #[test]
-    fn a_late_pass_through_is_retimed_to_the_earliest_common_time() {
-        // A state and target from a chunked policy stream (the synthetic bench's): joint 2
-        // cannot reach its target on time on its own, and joint 0 cannot be slowed down to
-        // joint 2's time with its asked pass-through velocity, so the synchronised plan with
-        // the asked velocities arrives far later than joint 2 alone could.
-        let limits = JointLimits::ur5e();
-        let dt = 0.008;
-        let mut s = Streamer::new(limits, dt, HOME, 0.0).unwrap();
-        s.state = JointState {
-            q: [
-                -0.019_619_228_7,
-                -1.203_748_557,
-                1.607_569_191,
-                -1.973_821_707,
-                -1.571_015_153,
-                -0.019_619_223,
-            ],
-            qd: [
-                -0.120_487_525,
-                0.005_014_055,
-                -0.006_661_981,
-                0.002_625_096,
-                -3.042_21e-5,
-                -0.120_487_49,
-            ],
-            qdd: [
-                0.313_252_132,
-                0.431_671_877,
-                -0.511_859_398,
-                0.251_147_458,
-                0.0,
-                0.313_252_109,
-            ],
-        };
-        s.load_state();
-        let target = JointTarget::position([
-            -0.029_841_296,
-            -1.201_086_989,
-            1.603_778_015,
-            -1.972_697_457,
-            -1.571_023_669,
-            -0.029_841_287,
-        ])
-        .with_velocity([
-            -0.119_263_545,
-            0.026_929_638,
-            -0.038_346_725,
-            0.011_390_536,
-            -9.436_5e-5,
-            -0.119_263_51,
-        ])
-        .arriving_at(0.086);
-        let mut samples = vec![*s.state()];
-        samples.push(s.step(&target).unwrap());
-        // Joint 2's own minimum is about 0.102 s: late by about 16 ms, not by 0.2 s.
-        assert!(
-            s.lateness() > 0.0 && s.lateness() < 0.03,
-            "late {}",
-            s.lateness()
-        );
-        let arrival = 0.086 + s.lateness();
-        while s.time() < arrival - dt / 2.0 {
-            samples.push(s.step(&target).unwrap());
-        }
-        assert_within_limits(&samples, dt, &limits);
-        // Every joint still gets to the target's position (passed within the last tick).
-        for j in 0..DOF {
-            let err = (s.state().q[j] - target.q[j]).abs();
-            assert!(err < 0.3 * dt, "joint {j} off by {err}");
-        }
     }
 }
