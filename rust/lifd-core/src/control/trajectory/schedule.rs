@@ -56,7 +56,6 @@ pub struct Schedule {
     knots: Vec<Knot>,
     capacity: usize,
     last_waypoint_time: Option<f64>,
-    streaming: bool,
     max_speed: Joints,
     limits: JointLimits,
 }
@@ -98,7 +97,6 @@ impl Schedule {
             knots,
             capacity,
             last_waypoint_time: None,
-            streaming: false,
             max_speed: limits.velocity,
             limits: *limits,
         })
@@ -145,7 +143,6 @@ impl Schedule {
         self.knots.clear();
         self.knots.push(Knot { t, q });
         self.last_waypoint_time = None;
-        self.streaming = false;
         Ok(())
     }
 
@@ -169,7 +166,6 @@ impl Schedule {
         let at = now + duration.max(self.min_duration(&from, target));
         self.push_knot(at, target);
         self.last_waypoint_time = Some(now + duration);
-        self.streaming = false;
         Ok(at)
     }
 
@@ -203,7 +199,6 @@ impl Schedule {
         let at = end + (t - end).max(self.min_duration(&from, target));
         self.push_knot(at, target);
         self.last_waypoint_time = Some(t);
-        self.streaming = true;
         Ok(WaypointOutcome::Scheduled { at })
     }
 
@@ -232,17 +227,8 @@ impl Schedule {
     /// The target a [`Streamer`](super::Streamer) at time `t` should follow: the first waypoint
     /// after `t`, its time, and the velocity and acceleration to pass it with (the slope and
     /// curvature of the parabola through it and its neighbours, velocity zero for a joint that
-    /// turns around there, clamped into the limits). After the last waypoint: hold it, no
-    /// arrival time.
-    ///
-    /// The last waypoint of a streamed plan (one whose last edit was
-    /// [`Schedule::schedule_waypoint`] and which holds at least two waypoints after its cut
-    /// point) is passed with the velocity of the segment into it, not at rest: a policy's chunk
-    /// ends where the next chunk takes over, and arriving at rest at every chunk's end would
-    /// brake the stream before each new chunk and lag the path. If no waypoint follows, the
-    /// target after it is the waypoint at rest, so the stream comes back to it (overshooting by
-    /// at most the braking distance from that velocity). A lone waypoint and the end of
-    /// [`Schedule::servo`] (a move to one pose) are reached at rest.
+    /// turns around there, both zero at the last waypoint, clamped into the limits). After the
+    /// last waypoint: hold it, no arrival time.
     #[must_use]
     pub fn target(&self, t: f64) -> JointTarget {
         self.target_after(t, f64::NEG_INFINITY)
@@ -265,17 +251,7 @@ impl Schedule {
         }
         let knot = &k[next];
         let mut target = JointTarget::position(knot.q).arriving_at(knot.t);
-        if next + 1 == k.len() {
-            let prev = &k[next - 1];
-            let h_in = knot.t - prev.t;
-            // Knot 0 is a cut point: a lone waypoint after it is a move, reached at rest.
-            if self.streaming && next >= 2 && h_in > TIME_EPS {
-                for j in 0..DOF {
-                    let v = (knot.q[j] - prev.q[j]) / h_in;
-                    (target.qd[j], target.qdd[j]) = self.limits.feasible_pass_through(j, v, 0.0);
-                }
-            }
-        } else {
+        if next + 1 < k.len() {
             let (prev, after) = (&k[next - 1], &k[next + 1]);
             let (h_in, h_out) = (knot.t - prev.t, after.t - knot.t);
             for j in 0..DOF {
@@ -515,23 +491,8 @@ mod tests {
         let t = plan.target(1.5);
         assert_eq!(t.at, Some(2.0));
         assert_eq!(t.qd[0], 0.0);
-        // The last streamed waypoint is passed with the velocity of the segment into it (the
-        // next chunk takes over there); after it, hold it at rest.
-        let t = plan.target(2.5);
-        assert_eq!(t.at, Some(3.0));
-        assert!((t.qd[0] + 0.3).abs() < 1e-12, "{:?}", t.qd);
-        assert_eq!(t.qdd, [0.0; 6]);
+        // The last waypoint is reached at rest; after it, hold.
+        assert_eq!(plan.target(2.5).qd, [0.0; 6]);
         assert_eq!(plan.target(3.5), JointTarget::position(HOME));
-        // After a servo move the last waypoint is reached at rest.
-        plan.servo(&moved(0, 0.2), 1.0, 3.5).unwrap();
-        let t = plan.target(4.0);
-        assert_eq!((t.qd, t.at), ([0.0; 6], Some(4.5)));
-        plan.schedule_waypoint(&moved(0, 0.3), 5.0, 4.0).unwrap();
-        assert!(plan.target(4.7).qd[0] > 0.0);
-        plan.reset(HOME, 6.0).unwrap();
-        assert_eq!(plan.target(6.5), JointTarget::position(HOME));
-        // A lone waypoint is a move: reached at rest.
-        plan.schedule_waypoint(&moved(0, 0.1), 7.0, 6.0).unwrap();
-        assert_eq!(plan.target(6.5).qd, [0.0; 6]);
     }
 }
