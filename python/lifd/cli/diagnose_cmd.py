@@ -12,10 +12,14 @@ where the scene is lost, `lifd.eval.probes`). Files go to ``<out>/<kind>.{png,md
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
-from lifd.cli.eval_cmd import add_run_arguments, parse_methods, remove_empty_tree, run_settings
+from lifd.cli.eval_cmd import (
+    add_run_arguments,
+    parse_methods,
+    run_leaving_no_empty_out,
+    run_settings,
+)
 from lifd.errors import ConfigError
 
 KINDS = (
@@ -78,14 +82,7 @@ def register(sub: Any) -> None:  # noqa: ANN401 - argparse's subparsers action i
 
 def run(args: argparse.Namespace) -> int:
     """Executes ``lifd diagnose``; a run that fails leaves no empty ``--out`` folder behind."""
-    out = Path(args.out)
-    existed = out.exists()
-    try:
-        return _run(args)
-    except BaseException:
-        if not existed:
-            remove_empty_tree(out)
-        raise
+    return run_leaving_no_empty_out(args, _run)
 
 
 def _run(args: argparse.Namespace) -> int:

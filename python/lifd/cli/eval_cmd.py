@@ -13,6 +13,7 @@ import argparse
 import contextlib
 import os
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -302,16 +303,23 @@ def remove_empty_tree(path: Path) -> None:
             os.rmdir(folder)
 
 
-def run(args: argparse.Namespace) -> int:
-    """Executes ``lifd eval``; a run that fails leaves no empty ``--out`` folder behind."""
+def run_leaving_no_empty_out(
+    args: argparse.Namespace, body: Callable[[argparse.Namespace], int]
+) -> int:
+    """``body(args)``; when it fails, an ``--out`` folder it created and left empty is removed."""
     out = Path(args.out)
     existed = out.exists()
     try:
-        return _run(args)
+        return body(args)
     except BaseException:
         if not existed:
             remove_empty_tree(out)
         raise
+
+
+def run(args: argparse.Namespace) -> int:
+    """Executes ``lifd eval``; a run that fails leaves no empty ``--out`` folder behind."""
+    return run_leaving_no_empty_out(args, _run)
 
 
 def _run(args: argparse.Namespace) -> int:
